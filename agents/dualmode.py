@@ -1,0 +1,114 @@
+"""MPC controllers for a follower: dual-mode MPC (Section III-A, the Algorithm) and, with no
+terminal region, the conventional MPC (7)-(8) of Section V-A.
+
+One step k of the Algorithm, for follower j of leader i:
+
+1a  measure q_j(k), receive q_i(k) and the leader's plan u_hat_i(.; k)    (the Observation)
+1b  x_e(k) in X_f: u_j^o(k) = u_j^T(k), the terminal controller, saturated to U
+1c  otherwise solve (7) warm-started from u_hat_j(.; k), and u_j^o(k) = u_j^*(k; k)
+2b  in X_f: u_hat_j(.; k+1) = u_j^T(k+1 .. k+H), predicted on the model
+2c  otherwise u_hat_j(.; k+1) = [u_j^*(k+1 .. k+H-1; k), u_j^T(k+H)]
+2d  u_hat_j(.; k+1) is the Decision's plan, transmitted to j's followers
+At k = 0 both plans are the Algorithm's zeros (agents/plans.py).
+
+Choices where the paper is silent (the README lists them too):
+- Warm-start safeguard ("suboptimal MPC", Scokaert, Mayne and Rawlings 1999): if the shifted
+  plan u_hat_j(.; k) is feasible and cheaper than what the solver returns, it is kept. Then
+  J^*(k+1) <= J_hat(k+1) holds by construction, as Lemma 4.3's proof (14) assumes.
+- Solver failure: the shifted previous plan, saturated to U, is applied; mode "fallback".
+- Terminal constraint unattainable (the soft constraint of agents/mpc.py is violated and no
+  feasible warm start exists): the solver's best sequence is applied; mode "relaxed".
+- Conventional MPC: no X_f and no terminal controller; the warm start repeats the last input.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.formation import SetPoint
+from agents.geometry import cartesian_error
+from agents.mpc import FormationOCP, MPCParams, OCPResult, q_norm2
+from agents.plans import initial_plan, leader_input, shift_plan
+from agents.terminal import rollout_terminal, terminal_input
+from agents.types import Decision, Observation
+from world.model import rollout_poses
+
+
+class MPCController:
+    """Dual-mode MPC when `terminal_law` is given (with params.terminal_radius), else conventional MPC."""
+
+    def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams, terminal_law=None, ocp=None):
+        """`ocp` replaces the problem's solver (an object with FormationOCP's `solve`/`evaluate`),
+        for benchmarks against other solvers; by default FormationOCP."""
+        if (terminal_law is None) != (params.terminal_radius is None):
+            raise ValueError("dual-mode MPC needs both a terminal law and a terminal radius")
+        self.dt = dt
+        self.setpoint = setpoint
+        self.params = params
+        self.horizon = params.horizon
+        self.law = terminal_law
+        self.ocp = ocp if ocp is not None else FormationOCP(dt=dt, setpoint=setpoint, params=params)
+        self._plan = initial_plan(params.horizon)  # u_hat_j(.; k)
+        self._memory = None if terminal_law is None else terminal_law.initial_memory()
+
+    def in_terminal_region(self, x_e) -> bool:
+        r = self.params.terminal_radius
+        return r is not None and float(q_norm2(x_e, self.params.Q)) <= r * r
+
+    def step(self, obs: Observation) -> Decision:
+        q_i, q_j = obs.leader_pose, obs.pose
+        leader_plan = obs.leader_plan[: self.horizon]
+        x_e = cartesian_error(q_i, q_j, self.setpoint.cartesian)
+        if self.in_terminal_region(x_e):
+            decision = self._terminal_step(q_i, q_j, leader_plan)
+        else:
+            decision = self._mpc_step(q_i, q_j, leader_plan)
+        if self.law is not None:
+            self._memory = self.law.memory_after(q_i, q_j, decision.u)
+        self._plan = decision.plan
+        return decision
+
+    def _terminal_step(self, q_i, q_j, leader_plan) -> Decision:
+        u, status = terminal_input(
+            self.law, q_i=q_i, q_j=q_j, u_i=leader_plan[0], memory=self._memory, bounds=self.params.bounds
+        )
+        plan = rollout_terminal(
+            self.law, q_i=q_i, q_j=q_j, u_now=u, leader_plan=leader_plan,
+            bounds=self.params.bounds, dt=self.dt, horizon=self.horizon,
+        )
+        return Decision(u=u, plan=plan, mode="terminal", status=status)
+
+    def _mpc_step(self, q_i, q_j, leader_plan) -> Decision:
+        p = FormationOCP.parameters(q_j, q_i, leader_plan)
+        tol = FormationOCP.FEASIBILITY_TOL
+        candidate = self.params.bounds.clip(self._plan)
+        cand_cost, cand_excess, _ = self.ocp.evaluate(candidate, p)
+        cand_ok = cand_excess <= tol and np.isfinite(cand_cost)
+        try:
+            result = self.ocp.solve(p=p, guess=self._plan)
+        except (RuntimeError, ValueError, FloatingPointError) as error:  # CasADi reports failures as RuntimeError
+            result = OCPResult(candidate, cand_cost, cand_excess, False, f"solver error: {error}", 0.0, 0)
+        if not result.success:
+            used, cost, mode = candidate, cand_cost, "fallback"
+        elif cand_ok and (result.terminal_excess > tol or cand_cost < result.cost):
+            used, cost, mode = candidate, cand_cost, "mpc"
+        elif result.terminal_excess > tol:
+            used, cost, mode = result.plan, result.cost, "relaxed"
+        else:
+            used, cost, mode = result.plan, result.cost, "mpc"
+        status = result.status if used is result.plan else f"{result.status}; kept warm start"
+        plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
+        return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status)
+
+    def _tail(self, q_i, q_j, leader_plan, used) -> np.ndarray:
+        """u_j^T(k+H) at the predicted state x_e(k+H) (step 2c); the last input without a terminal law."""
+        if self.law is None:
+            return used[-1]
+        H = self.horizon
+        Q_j = np.vstack([q_j, rollout_poses(q_j, used, self.dt)])  # q_j(k .. k+H)
+        Q_i = np.vstack([q_i, rollout_poses(q_i, leader_plan, self.dt)])
+        memory = self.law.memory_after(Q_i[H - 1], Q_j[H - 1], used[H - 1])
+        u, _ = terminal_input(
+            self.law, q_i=Q_i[H], q_j=Q_j[H], u_i=leader_input(leader_plan, H), memory=memory, bounds=self.params.bounds
+        )
+        return u

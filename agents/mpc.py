@@ -1,0 +1,178 @@
+"""The formation MPC problem, eq. (5)-(9): cost, constraints and solver (controllers: agents/dualmode.py).
+
+For follower j of leader i, with decision U = [u_j(k), ..., u_j(k+H-1)] and parameters
+q_j(k), q_i(k) and the leader's plan u_hat_i(k..k+H-1; k):
+
+    J_H = sum_{m=1..H} lambda(x_e(k+m)) * ( |x_e(k+m)|_Q^2 + |u_j(k+m-1)|_R^2 )      (5)-(8)
+    s.t. x_e(k+m) from the model (1) for both robots (single shooting), u_j in U,
+         x_e(k+H) in X_f = { x : |x|_Q <= r }                                          (9)
+
+The error x_e is eq. (3) (agents/geometry.py), the model is world/model.py; Q and R are diagonal.
+
+The switch lambda (eq. (5): 0 inside X_f, 1 outside) is written for a gradient-based solver
+as a C1 smoothstep of the squared Q-norm (`switch_root`): exactly 0 on and inside the ball of
+radius r, rising to exactly 1 at radius r + band. It is 0 inside X_f, as Lemma 4.3's proof needs
+(a candidate ending in X_f pays nothing there); beyond r + band it is the paper's cost.
+
+The terminal constraint is softened by an exact L1 penalty: |x_e(k+H)|_Q^2 - r^2 <= s, s >= 0,
+cost + rho s + s^2 (the quadratic term only keeps the QPs well conditioned). Whenever the hard problem is feasible and rho exceeds the constraint's
+multiplier, the solution is the hard one (s = 0); when it is not, the solver still returns
+the input sequence closest to reaching X_f, which the dual-mode controller reports as mode
+"relaxed" instead of failing. The conventional MPC (no X_f) has lambda = 1 and no constraint.
+
+Solver: the Gauss-Newton SQP of agents/sqp.py (convex QPs with qrqp), built once on an SX
+graph. `formation_terms` is generic over SX/MX so the benchmark builds the very same problem
+in Opti + IPOPT as a baseline.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from agents.formation import SetPoint
+from agents.geometry import cartesian_error
+from agents.sqp import GaussNewtonSQP
+from agents.types import InputBounds
+from world.buffered import Buffered
+from world.model import rollout
+
+
+@dataclass(frozen=True)
+class MPCParams:
+    horizon: int
+    Q: tuple[float, float, float]  # diagonal of Q
+    R: tuple[float, float]  # diagonal of R
+    bounds: InputBounds
+    terminal_radius: float | None = None  # r of X_f in the Q-norm; None: conventional MPC
+    terminal_band: float = 1.0  # width (Q-norm) over which lambda ramps from 0 to 1
+    terminal_penalty: float = 1e4  # rho of the exact L1 penalty on the terminal constraint
+    max_iter: int = 30
+
+
+def switch_root(x_norm2, r: float, band: float):
+    """sqrt(lambda(x_e)): lambda of eq. (5), smoothed, is the smoothstep s^2 (3 - 2 s) of
+    s = (|x|_Q^2 - r^2) / ((r + band)^2 - r^2) clipped to [0, 1]: 0 for |x|_Q <= r, 1 for
+    |x|_Q >= r + band, C1 between. Its root s sqrt(3 - 2 s) enters the residuals, so the
+    Gauss-Newton model sees how the switch itself moves with the inputs."""
+    s = ca.fmin(ca.fmax((x_norm2 - r * r) / ((r + band) ** 2 - r * r), 0.0), 1.0)
+    return s * ca.sqrt(3.0 - 2.0 * s)
+
+
+def q_norm2(x_e, Q):
+    return Q[0] * x_e[0] ** 2 + Q[1] * x_e[1] ** 2 + Q[2] * x_e[2] ** 2
+
+
+def stage_root(x_e, params: MPCParams):
+    """sqrt(lambda(x_e)); 1 without X_f (conventional MPC)."""
+    if params.terminal_radius is None:
+        return 1.0
+    return switch_root(q_norm2(x_e, params.Q), params.terminal_radius, params.terminal_band)
+
+
+def stage_residual(x_e, u, params: MPCParams):
+    """r with |r|^2 = L(x_e, u) = lambda(x_e) (|x_e|_Q^2 + |u|_R^2), eq. (5)-(6)."""
+    q, rr = [math.sqrt(x) for x in params.Q], [math.sqrt(x) for x in params.R]
+    root = stage_root(x_e, params)
+    return ca.vertcat(q[0] * x_e[0], q[1] * x_e[1], q[2] * x_e[2], rr[0] * u[0], rr[1] * u[1]) * root
+
+
+def stage_cost(x_e, u, params: MPCParams):
+    """L(x_e, u), eq. (5)-(6), computed exactly as the solver's cost is."""
+    return float(ca.sumsqr(stage_residual(x_e, u, params)))
+
+
+def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint: SetPoint, params: MPCParams):
+    """The problem's pieces for inputs U (2 x H), on SX, MX or numbers: the stage residuals
+    r_m (J_H = sum_m |r_m|^2), the terminal residual sqrt(Q) x_e(k+H) and X_e (3 x H)."""
+    H = params.horizon
+    Q_j = rollout(dt, H)(q_j, U)
+    Q_i = rollout(dt, H)(q_i, U_i)
+    residuals, errors = [], []
+    for m in range(H):
+        x_e = ca.vertcat(*cartesian_error(Q_i[:, m], Q_j[:, m], setpoint.cartesian))
+        errors.append(x_e)
+        residuals.append(stage_residual(x_e, U[:, m], params))
+    terminal = ca.vertcat(*[math.sqrt(q) * errors[-1][n] for n, q in enumerate(params.Q)])
+    return residuals, terminal, ca.horzcat(*errors)
+
+
+def formation_cost(U, q_j, q_i, U_i, *, dt: float, setpoint: SetPoint, params: MPCParams):
+    """(J_H, |x_e(k+H)|_Q^2, X_e (3 x H))."""
+    residuals, terminal, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=setpoint, params=params)
+    return sum(ca.sumsqr(r) for r in residuals), ca.sumsqr(terminal), X_e
+
+
+@dataclass(frozen=True)
+class OCPResult:
+    plan: np.ndarray  # (H, 2) within U
+    cost: float  # J_H at `plan` (stage cost, no penalty)
+    terminal_excess: float  # |x_e(k+H)|_Q^2 - r^2 at `plan` (<= 0: terminal constraint met)
+    success: bool
+    status: str
+    solve_ms: float
+    iterations: int
+
+
+class FormationOCP:
+    """Problem (7)-(9) for one follower, built once; `solve` and `evaluate` per step."""
+
+    # A terminal constraint counts as met up to this excess in |x|_Q^2.
+    FEASIBILITY_TOL = 1e-6
+
+    def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams):
+        self.params = params
+        H = params.horizon
+        # The solver works on inputs scaled by the half-widths of U, so v and w have like sizes.
+        self._scale = np.tile((params.bounds.upper - params.bounds.lower) / 2.0, H)
+        U_scaled = ca.SX.sym("U_scaled", 2, H)
+        U = U_scaled * ca.DM(self._scale.reshape(H, 2).T)
+        q_j, q_i = ca.SX.sym("q_j", 3), ca.SX.sym("q_i", 3)
+        U_i = ca.SX.sym("U_i", 2, H)
+        p = ca.vertcat(q_j, q_i, ca.vec(U_i))
+        residuals, terminal, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=setpoint, params=params)
+        J = sum(ca.sumsqr(r) for r in residuals)
+        dual = params.terminal_radius is not None
+        r2 = params.terminal_radius ** 2 if dual else 0.0
+        excess = ca.sumsqr(terminal) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
+        self._evaluate = Buffered(ca.Function("evaluate", [ca.vec(U_scaled), p], [J, excess, X_e]))
+        lower, upper = np.tile(params.bounds.lower, H) / self._scale, np.tile(params.bounds.upper, H) / self._scale
+        if dual:
+            s = ca.SX.sym("s")
+            z = ca.vertcat(ca.vec(U_scaled), s)
+            self._solver = GaussNewtonSQP(
+                z=z, p=p, residuals=residuals + [s], linear_cost=params.terminal_penalty * s,
+                constraints=[(terminal, -r2 - s)], lbz=np.r_[lower, 0.0], ubz=np.r_[upper, np.inf], max_iter=params.max_iter,
+                elastic=2 * H,
+            )
+        else:
+            self._solver = GaussNewtonSQP(
+                z=ca.vec(U_scaled), p=p, residuals=residuals, linear_cost=0,
+                lbz=lower, ubz=upper, max_iter=params.max_iter,
+            )
+
+    @staticmethod
+    def parameters(q_j, q_i, leader_plan) -> np.ndarray:
+        return np.r_[np.asarray(q_j, dtype=np.float64), np.asarray(q_i, dtype=np.float64), np.asarray(leader_plan).ravel()]
+
+    def evaluate(self, plan: np.ndarray, p: np.ndarray) -> tuple[float, float, np.ndarray]:
+        """(J_H, terminal excess, predicted errors (H, 3)) of an input sequence (H, 2)."""
+        J, excess, X_e = self._evaluate(np.asarray(plan).ravel() / self._scale, p)
+        return float(J[0]), float(excess[0]), X_e.reshape(-1, 3).copy()
+
+    def solve(self, *, p: np.ndarray, guess: np.ndarray) -> OCPResult:
+        H = self.params.horizon
+        z0 = np.asarray(guess, dtype=np.float64).ravel() / self._scale
+        if self.params.terminal_radius is not None:
+            z0 = np.r_[z0, 0.0]
+        start = time.perf_counter()
+        result = self._solver.solve(z0, p)
+        solve_ms = (time.perf_counter() - start) * 1e3
+        plan = self.params.bounds.clip((result.z[: 2 * H] * self._scale).reshape(H, 2))
+        cost, excess, _ = self.evaluate(plan, p)
+        ok = result.success and np.isfinite(cost)
+        return OCPResult(plan, cost, excess, ok, result.status, solve_ms, result.iterations)

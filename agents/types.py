@@ -1,0 +1,73 @@
+"""Values that cross the controller boundary: what a controller reads at step k and what it decides.
+
+Every field is a number a message can carry, so the same controller runs unchanged in the
+single-process reference runner and in a robot's own process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class InputBounds:
+    """The input set U = {v_min <= v <= v_max, w_min <= w <= w_max} (a box, as in Section V-C)."""
+
+    v_min: float
+    v_max: float
+    w_min: float
+    w_max: float
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([self.v_min, self.w_min])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([self.v_max, self.w_max])
+
+    def clip(self, u: np.ndarray) -> np.ndarray:
+        """Saturate inputs (..., 2) to U."""
+        return np.clip(np.asarray(u, dtype=np.float64), self.lower, self.upper)
+
+    def contains(self, u: np.ndarray) -> bool:
+        u = np.asarray(u, dtype=np.float64)
+        return bool(np.all(u >= self.lower) and np.all(u <= self.upper))
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Robot j's inputs at step k.
+
+    pose:        q_j(k) = [x, y, theta] from the world (step 1a, "measure").
+    leader_pose: q_i(k) as robot i transmitted it, None for the root.
+    leader_plan: u_hat_i(.; k), shape (H_i, 2): the plan robot i sent during step k-1
+                 (at k = 0 the Algorithm's zeros, see `agents.plans.initial_plan`). None for the root.
+    """
+
+    k: int
+    pose: np.ndarray
+    leader_pose: np.ndarray | None = None
+    leader_plan: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Robot j's output at step k.
+
+    u:        u_j^o(k) = [v, w], applied over [t_k, t_k+1) (step 2a).
+    plan:     u_hat_j(.; k+1), shape (H, 2), transmitted to j's followers (step 2d).
+    mode:     "script", "feedback", "mpc", "terminal", "relaxed", "fallback" or "singular".
+    cost:     J_H^*(k) of the applied sequence (stage cost only), None where no MPC ran.
+    solve_ms: wall time of the solver call, None where no solver ran.
+    status:   the solver's or control law's status word.
+    """
+
+    u: np.ndarray
+    plan: np.ndarray
+    mode: str
+    cost: float | None = None
+    solve_ms: float | None = None
+    status: str = "ok"

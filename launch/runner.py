@@ -1,0 +1,74 @@
+"""The single-process reference runner: the whole fleet, step by step, in one process.
+
+At every step k, in this order, exactly as the distributed agents do it:
+1. every robot j observes q_j(k), its leader's q_i(k), and the plan u_hat_i(.; k) its leader
+   decided during step k-1 (the Algorithm's zeros at k = 0);
+2. every controller decides u_j(k) and u_hat_j(.; k+1) from that observation alone (so the
+   order among robots does not matter: nobody sees a neighbour's step-k decision);
+3. the plant integrates all robots one step with world.model.step_poses.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.plans import initial_plan
+from agents.types import Decision, Observation
+from launch.controllers import build_controller
+from launch.scenario import Scenario
+from world.model import step_poses
+
+
+@dataclass
+class RunRecord:
+    """Everything a summary needs, per step and robot (index order = scenario.robots)."""
+
+    robot_ids: tuple[str, ...]
+    poses: np.ndarray  # (K+1, N, 3): q(k) for k = 0..K
+    inputs: np.ndarray  # (K, N, 2): u(k)
+    modes: list[list[str]] = field(default_factory=list)  # [k][n]
+    costs: list[list[float | None]] = field(default_factory=list)
+    solve_ms: list[list[float | None]] = field(default_factory=list)
+    wall_time: float = 0.0
+
+    @property
+    def steps(self) -> int:
+        return self.inputs.shape[0]
+
+    def append(self, k: int, decisions: list[Decision]) -> None:
+        self.inputs[k] = [d.u for d in decisions]
+        self.modes.append([d.mode for d in decisions])
+        self.costs.append([d.cost for d in decisions])
+        self.solve_ms.append([d.solve_ms for d in decisions])
+
+
+def observe(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: dict) -> Observation:
+    """Robot robot_id's observation at step k, from step-k poses and the plans sent at k-1."""
+    leader = scenario.graph.leader_of(robot_id)
+    if leader is None:
+        return Observation(k=k, pose=poses[robot_id])
+    plan = plans[leader] if k > 0 else initial_plan(scenario.plan_length(leader))
+    return Observation(k=k, pose=poses[robot_id], leader_pose=poses[leader], leader_plan=plan)
+
+
+def run_in_process(scenario: Scenario, *, progress=None) -> RunRecord:
+    ids = tuple(r.id for r in scenario.robots)
+    controllers = {rid: build_controller(scenario, rid) for rid in ids}
+    K, N = scenario.steps, len(ids)
+    record = RunRecord(robot_ids=ids, poses=np.empty((K + 1, N, 3)), inputs=np.empty((K, N, 2)))
+    record.poses[0] = [r.pose for r in scenario.robots]
+    plans: dict[str, np.ndarray] = {}
+    start = time.perf_counter()
+    for k in range(K):
+        poses = dict(zip(ids, record.poses[k]))
+        decisions = [controllers[rid].step(observe(scenario, rid, k, poses, plans)) for rid in ids]
+        plans = {rid: d.plan for rid, d in zip(ids, decisions)}
+        record.append(k, decisions)
+        record.poses[k + 1] = step_poses(record.poses[k], record.inputs[k], scenario.dt)
+        if progress is not None:
+            progress(k + 1, K)
+    record.wall_time = time.perf_counter() - start
+    return record

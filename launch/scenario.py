@@ -1,0 +1,396 @@
+"""Scenario files: TOML read strictly into frozen dataclasses.
+
+Layout (README "Scenario format" has the full reference):
+
+    [scenario]         name, description, dt, duration
+    [defaults.limits]  v = [min, max], w = [min, max]        the input set U
+    [defaults.mpc]     H, Q, R, r, band, penalty, max_iter, terminal
+    [defaults.robust]  k1, k2, beta1, boundary_layer, v0
+    [defaults.sbc]     k1, k2, d
+    [[robots]]         id, pose, controller, leader, setpoint | polar_setpoint, script,
+                       and optional limits / mpc / robust / sbc tables overriding the defaults
+
+Unknown keys, wrong types and out-of-range values raise `ScenarioError`, whose message
+starts with the dotted name of the offending field. `--set path=value` overrides are applied
+to the raw tables before validation; `robots.<id>.<key>` addresses a robot by its id.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from agents.formation import Edge, FormationError, FormationGraph, SetPoint
+from agents.mpc import MPCParams
+from agents.robust import RobustParams
+from agents.sbc import SBCParams
+from agents.script import Segment
+from agents.types import InputBounds
+
+CONTROLLERS = ("script", "mpc", "dual-mode", "robust", "sbc")
+TERMINAL_LAWS = ("robust", "sbc")
+
+
+class ScenarioError(ValueError):
+    """A bad scenario; str(error) is one line that starts with the field's name."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    id: str
+    pose: tuple[float, float, float]
+    controller: str
+    leader: str | None
+    setpoint: SetPoint | None
+    script: tuple[Segment, ...]
+    limits: InputBounds | None
+    mpc: MPCParams | None
+    terminal: str | None  # terminal law of a dual-mode robot
+    robust: RobustParams | None
+    sbc: SBCParams | None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    dt: float
+    duration: float
+    robots: tuple[RobotConfig, ...]
+    graph: FormationGraph
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def robot(self, robot_id: str) -> RobotConfig:
+        return next(r for r in self.robots if r.id == robot_id)
+
+    def plan_length(self, robot_id: str) -> int:
+        """H of the plans robot_id transmits: its own H for an MPC robot, else the longest H among
+        its followers (1 if it has none)."""
+        robot = self.robot(robot_id)
+        if robot.mpc is not None:
+            return robot.mpc.horizon
+        needs = [self.robot(f).mpc.horizon for f in self.graph.followers_of(robot_id) if self.robot(f).mpc]
+        return max(needs, default=1)
+
+
+# ---------------------------------------------------------------- typed access to raw tables
+_MISSING = object()
+
+
+def _describe(value: Any) -> str:
+    return f"{type(value).__name__} {value!r}"
+
+
+def _require(table: dict, key: str, field: str) -> Any:
+    if key not in table:
+        raise ScenarioError(field, "missing")
+    return table[key]
+
+
+def _number(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(field, f"must be a number, got {_describe(value)}")
+    if not math.isfinite(value):
+        raise ScenarioError(field, f"must be finite, got {value}")
+    return float(value)
+
+
+def _integer(value: Any, field: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ScenarioError(field, f"must be an integer, got {_describe(value)}")
+    return value
+
+
+def _string(value: Any, field: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ScenarioError(field, f"must be a non-empty string, got {_describe(value)}")
+    return value
+
+
+def _vector(value: Any, field: str, length: int) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != length:
+        raise ScenarioError(field, f"must be a list of {length} numbers, got {_describe(value)}")
+    return tuple(_number(x, f"{field}[{i}]") for i, x in enumerate(value))
+
+
+def _table(value: Any, field: str) -> dict:
+    if not isinstance(value, dict):
+        raise ScenarioError(field, f"must be a table, got {_describe(value)}")
+    return value
+
+
+def _check_keys(table: dict, allowed: tuple[str, ...], where: str) -> None:
+    for key in table:
+        if key not in allowed:
+            prefix = f"{where}." if where else ""
+            raise ScenarioError(f"{prefix}{key}", f"unknown key (expected one of: {', '.join(allowed)})")
+
+
+def _positive(x: float, field: str) -> float:
+    if not x > 0:
+        raise ScenarioError(field, f"must be > 0, got {x}")
+    return x
+
+
+def _merged(defaults: dict, robot: dict, section: str, rid_field: str) -> tuple[dict, dict[str, str]]:
+    """defaults.<section> overridden key by key by robots[i].<section>; with each key's field name."""
+    base = _table(defaults.get(section, {}), f"defaults.{section}")
+    own = _table(robot.get(section, {}), f"{rid_field}.{section}")
+    _check_keys(base, _SECTION_KEYS[section], f"defaults.{section}")
+    _check_keys(own, _SECTION_KEYS[section], f"{rid_field}.{section}")
+    merged = {**base, **own}
+    names = {k: (f"{rid_field}.{section}.{k}" if k in own else f"defaults.{section}.{k}") for k in merged}
+    return merged, names
+
+
+def _get(table: dict, names: dict[str, str], key: str, section_field: str, default: Any = _MISSING) -> tuple[Any, str]:
+    if key in table:
+        return table[key], names[key]
+    if default is _MISSING:
+        raise ScenarioError(f"{section_field}.{key}", "missing")
+    return default, f"{section_field}.{key}"
+
+
+# ---------------------------------------------------------------- sections
+_LIMITS_KEYS = ("v", "w")
+_MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal")
+_ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
+_SBC_KEYS = ("k1", "k2", "d")
+_SECTION_KEYS = {"limits": _LIMITS_KEYS, "mpc": _MPC_KEYS, "robust": _ROBUST_KEYS, "sbc": _SBC_KEYS}
+_ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "limits", "mpc", "robust", "sbc")
+
+
+def _interval(value: Any, field: str) -> tuple[float, float]:
+    lo, hi = _vector(value, field, 2)
+    if lo > hi:
+        raise ScenarioError(field, f"lower bound {lo} exceeds upper bound {hi}")
+    return lo, hi
+
+
+def _limits(defaults: dict, robot: dict, where: str) -> InputBounds | None:
+    table, names = _merged(defaults, robot, "limits", where)
+    if not table:
+        return None
+    v = _interval(*_get(table, names, "v", f"{where}.limits"))
+    w = _interval(*_get(table, names, "w", f"{where}.limits"))
+    return InputBounds(v_min=v[0], v_max=v[1], w_min=w[0], w_max=w[1])
+
+
+def _mpc(defaults: dict, robot: dict, where: str, *, dual: bool, limits: InputBounds | None) -> tuple[MPCParams, str | None]:
+    table, names = _merged(defaults, robot, "mpc", where)
+    field = f"{where}.mpc"
+    if limits is None:
+        raise ScenarioError(f"{where}.limits", "an MPC robot needs the input set U (limits.v and limits.w)")
+    value, name = _get(table, names, "H", field)
+    horizon = _integer(value, name)
+    if horizon < 1:
+        raise ScenarioError(name, f"must be >= 1, got {horizon}")
+    weights = {}
+    for key, n in (("Q", 3), ("R", 2)):
+        value, name = _get(table, names, key, field)
+        weights[key] = _vector(value, name, n)
+        if any(x <= 0 for x in weights[key]):
+            raise ScenarioError(name, f"must be positive (a positive definite diagonal), got {list(weights[key])}")
+    value, name = _get(table, names, "max_iter", field, 30)
+    max_iter = _integer(value, name)
+    if max_iter < 1:
+        raise ScenarioError(name, f"must be >= 1, got {max_iter}")
+    radius = band = penalty = None
+    terminal = None
+    if dual:
+        radius = _positive(_number(*_get(table, names, "r", field)), names.get("r", f"{field}.r"))
+        band = _positive(_number(*_get(table, names, "band", field, 1.0)), names.get("band", f"{field}.band"))
+        penalty = _positive(_number(*_get(table, names, "penalty", field, 1e4)), names.get("penalty", f"{field}.penalty"))
+        value, name = _get(table, names, "terminal", field)
+        terminal = _string(value, name)
+        if terminal not in TERMINAL_LAWS:
+            raise ScenarioError(name, f"must be one of {', '.join(TERMINAL_LAWS)}, got {terminal!r}")
+    params = MPCParams(
+        horizon=horizon, Q=weights["Q"], R=weights["R"], bounds=limits, terminal_radius=radius,
+        terminal_band=band if band is not None else 1.0,
+        terminal_penalty=penalty if penalty is not None else 1e4, max_iter=max_iter,
+    )
+    return params, terminal
+
+
+def _robust(defaults: dict, robot: dict, where: str) -> RobustParams:
+    table, names = _merged(defaults, robot, "robust", where)
+    field = f"{where}.robust"
+    gains = {k: _positive(_number(*_get(table, names, k, field)), names.get(k, f"{field}.{k}")) for k in ("k1", "k2", "beta1")}
+    value, name = _get(table, names, "boundary_layer", field)
+    layer = _vector(value, name, 2)
+    if any(x <= 0 for x in layer):
+        raise ScenarioError(name, f"must be positive, got {list(layer)}")
+    v0 = _number(*_get(table, names, "v0", field, 0.0))
+    return RobustParams(k1=gains["k1"], k2=gains["k2"], beta1=gains["beta1"], boundary_layer=layer, v0=v0)
+
+
+def _sbc(defaults: dict, robot: dict, where: str) -> SBCParams:
+    table, names = _merged(defaults, robot, "sbc", where)
+    field = f"{where}.sbc"
+    values = {k: _positive(_number(*_get(table, names, k, field)), names.get(k, f"{field}.{k}")) for k in _SBC_KEYS}
+    return SBCParams(**values)
+
+
+def _script(value: Any, field: str, limits: InputBounds | None) -> tuple[Segment, ...]:
+    if not isinstance(value, list) or not value:
+        raise ScenarioError(field, f"must be a non-empty list of [v, w, duration], got {_describe(value)}")
+    segments = []
+    for i, item in enumerate(value):
+        v, w, duration = _vector(item, f"{field}[{i}]", 3)
+        _positive(duration, f"{field}[{i}].duration")
+        if limits is not None and not limits.contains([v, w]):
+            raise ScenarioError(f"{field}[{i}]", f"(v, w) = ({v}, {w}) is outside the robot's limits")
+        segments.append(Segment(v=v, w=w, duration=duration))
+    return tuple(segments)
+
+
+def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
+    table = _table(raw, f"robots[{index}]")
+    rid = _string(_require(table, "id", f"robots[{index}].id"), f"robots[{index}].id")
+    where = f"robots.{rid}"
+    _check_keys(table, _ROBOT_KEYS, where)
+    pose = _vector(_require(table, "pose", f"{where}.pose"), f"{where}.pose", 3)
+    controller = _string(_require(table, "controller", f"{where}.controller"), f"{where}.controller")
+    if controller not in CONTROLLERS:
+        raise ScenarioError(f"{where}.controller", f"must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
+    limits = _limits(defaults, table, where)
+    leader = _string(table["leader"], f"{where}.leader") if "leader" in table else None
+
+    setpoint = None
+    if "setpoint" in table and "polar_setpoint" in table:
+        raise ScenarioError(f"{where}.polar_setpoint", "give either setpoint [dx, dy] or polar_setpoint [l, eta], not both")
+    try:
+        if "setpoint" in table:
+            setpoint = SetPoint.from_cartesian(*_vector(table["setpoint"], f"{where}.setpoint", 2), where=f"{where}.setpoint")
+        elif "polar_setpoint" in table:
+            setpoint = SetPoint.from_polar(*_vector(table["polar_setpoint"], f"{where}.polar_setpoint", 2), where=f"{where}.polar_setpoint")
+    except FormationError as error:
+        field, _, message = str(error).partition(": ")
+        raise ScenarioError(field, message) from None
+
+    if controller == "script":
+        if leader is not None:
+            raise ScenarioError(f"{where}.leader", "a scripted robot is a root: it has no leader")
+        if "script" not in table:
+            raise ScenarioError(f"{where}.script", "missing (controller = \"script\" needs segments [v, w, duration])")
+        script = _script(table["script"], f"{where}.script", limits)
+    else:
+        if "script" in table:
+            raise ScenarioError(f"{where}.script", f"only a scripted robot has a script (controller is {controller!r})")
+        if leader is None:
+            raise ScenarioError(f"{where}.leader", f"missing (controller {controller!r} follows a leader)")
+        if setpoint is None:
+            raise ScenarioError(f"{where}.setpoint", "missing (a follower needs setpoint [dx, dy] or polar_setpoint [l, eta])")
+        script = ()
+
+    mpc = terminal = None
+    if controller in ("mpc", "dual-mode"):
+        mpc, terminal = _mpc(defaults, table, where, dual=controller == "dual-mode", limits=limits)
+    law = terminal if controller == "dual-mode" else controller
+    robust = _robust(defaults, table, where) if law == "robust" else None
+    sbc = _sbc(defaults, table, where) if law == "sbc" else None
+    return RobotConfig(
+        id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
+        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc,
+    )
+
+
+def parse(raw: dict) -> Scenario:
+    """Validate raw TOML tables into a Scenario."""
+    _check_keys(raw, ("scenario", "defaults", "robots"), "")
+    head = _table(_require(raw, "scenario", "scenario"), "scenario")
+    _check_keys(head, ("name", "description", "dt", "duration"), "scenario")
+    name = _string(_require(head, "name", "scenario.name"), "scenario.name")
+    description = head.get("description", "")
+    if not isinstance(description, str):
+        raise ScenarioError("scenario.description", f"must be a string, got {_describe(description)}")
+    dt = _positive(_number(_require(head, "dt", "scenario.dt"), "scenario.dt"), "scenario.dt")
+    duration = _positive(_number(_require(head, "duration", "scenario.duration"), "scenario.duration"), "scenario.duration")
+
+    defaults = _table(raw.get("defaults", {}), "defaults")
+    _check_keys(defaults, tuple(_SECTION_KEYS), "defaults")
+    for section, allowed in _SECTION_KEYS.items():
+        _check_keys(_table(defaults.get(section, {}), f"defaults.{section}"), allowed, f"defaults.{section}")
+    robots_raw = _require(raw, "robots", "robots")
+    if not isinstance(robots_raw, list) or not robots_raw:
+        raise ScenarioError("robots", f"must be a non-empty array of tables, got {_describe(robots_raw)}")
+    robots = tuple(_robot(r, i, defaults) for i, r in enumerate(robots_raw))
+
+    edges = [Edge(leader=r.leader, follower=r.id, setpoint=r.setpoint) for r in robots if r.leader is not None]
+    try:
+        graph = FormationGraph.build([r.id for r in robots], edges)
+    except FormationError as error:
+        raise ScenarioError("robots", str(error)) from None
+    for root in graph.roots:
+        if robot_by_id(robots, root).controller != "script":
+            raise ScenarioError(f"robots.{root}.controller", f"the root robot {root!r} must be scripted, got {robot_by_id(robots, root).controller!r}")
+    scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph)
+    for r in robots:
+        if r.leader is not None and r.mpc is not None:
+            available = scenario.plan_length(r.leader)
+            if r.mpc.horizon > available:
+                raise ScenarioError(f"robots.{r.id}.mpc.H", f"{r.mpc.horizon} exceeds the plan length {available} of its leader {r.leader!r}")
+    return scenario
+
+
+def robot_by_id(robots, rid: str) -> RobotConfig:
+    return next(r for r in robots if r.id == rid)
+
+
+# ---------------------------------------------------------------- files and overrides
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """'section.key=value' -> (['section', 'key'], value); value is TOML (a bare word is a string)."""
+    path, sep, value_text = text.partition("=")
+    if not sep or not path.strip():
+        raise ScenarioError(text, "an override reads section.key=value")
+    try:
+        value = tomllib.loads(f"v = {value_text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = value_text.strip()
+    return [p for p in path.strip().split(".")], value
+
+
+def apply_override(raw: dict, path: list[str], value: Any) -> None:
+    field = ".".join(path)
+    node: Any = raw
+    parts = list(path)
+    while len(parts) > 1:
+        part = parts.pop(0)
+        if node is raw and part == "robots":
+            rid = parts.pop(0)
+            matches = [r for r in raw.get("robots", []) if isinstance(r, dict) and r.get("id") == rid]
+            if not matches:
+                raise ScenarioError(field, f"no robot with id {rid!r}")
+            node = matches[0]
+            continue
+        if not isinstance(node, dict):
+            raise ScenarioError(field, "does not name a table")
+        node = node.setdefault(part, {})
+    if not isinstance(node, dict) or not parts:
+        raise ScenarioError(field, "does not name a table key")
+    node[parts[0]] = value
+
+
+def load(path: str | Path, overrides: list[str] = ()) -> Scenario:
+    """Read, override and validate a scenario file; raises ScenarioError."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(str(path), "no such file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise ScenarioError(str(path), f"not valid TOML: {error}") from None
+    for text in overrides:
+        apply_override(raw, *parse_override(text))
+    return parse(raw)

@@ -1,0 +1,141 @@
+"""The run summary (README, "Summary JSON"): the same schema for every way of running a scenario.
+
+Lemma 4.3 is checked on the recorded run for every dual-mode follower of a scripted leader
+(whose transmitted plan is exact, as the Lemma assumes): at every step k where the MPC ran at
+k and k+1 (mode "mpc" both times),
+
+    J*(k+1) - J*(k) <= -L(x_e(k+1), u*(k; k)) + tol,   tol = LYAPUNOV_RTOL (1 + |J*(k)|).
+
+Why this tol: plant and prediction share one discretisation, the warm start is re-evaluated
+exactly, and lambda is exactly 0 inside X_f, so the inequality holds up to floating-point
+rounding of the cost sums (~1e-15 relative per operation over a few hundred operations) and
+lambda's quadratic onset on the solver's 1e-6 terminal feasibility tolerance (< 1e-12 of the
+cost). 1e-9 relative leaves a thousandfold margin on both, far below any genuine decrease.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from agents.geometry import cartesian_error, formation_errors
+from agents.mpc import stage_cost
+from launch.runner import RunRecord
+from launch.scenario import Scenario
+from launch.controllers import build_controller
+
+LYAPUNOV_RTOL = 1e-9
+
+
+def cmd_sha256(inputs: np.ndarray) -> str:
+    """SHA-256 of the little-endian float64 bytes of every applied (v, w), in step order."""
+    return hashlib.sha256(np.ascontiguousarray(inputs, dtype="<f8").tobytes()).hexdigest()
+
+
+def _stats(values: list[float]) -> dict | None:
+    if not values:
+        return None
+    a = np.array(values)
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> tuple[int, int, float] | None:
+    """(violations, steps checked, largest excess) of Lemma 4.3 for one robot, or None if it does not apply."""
+    robot = scenario.robot(robot_id)
+    if robot.controller != "dual-mode" or scenario.robot(robot.leader).controller != "script":
+        return None
+    j = record.robot_ids.index(robot_id)
+    i = record.robot_ids.index(robot.leader)
+    violations = checked = 0
+    worst = -np.inf
+    for k in range(record.steps - 1):
+        if record.modes[k][j] != "mpc" or record.modes[k + 1][j] != "mpc":
+            continue
+        x_next = cartesian_error(record.poses[k + 1, i], record.poses[k + 1, j], robot.setpoint.cartesian)
+        decrease = float(stage_cost(x_next, record.inputs[k, j], robot.mpc))
+        j_k, j_next = record.costs[k][j], record.costs[k + 1][j]
+        excess = (j_next - j_k) + decrease
+        worst = max(worst, excess)
+        checked += 1
+        if excess > LYAPUNOV_RTOL * (1.0 + abs(j_k)):
+            violations += 1
+    return violations, checked, (float(worst) if checked else None)
+
+
+def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int) -> dict:
+    robot = scenario.robot(robot_id)
+    i, j = record.robot_ids.index(robot.leader), record.robot_ids.index(robot_id)
+    return formation_errors(record.poses[k, i], record.poses[k, j], robot.setpoint.cartesian, robot.setpoint.polar)
+
+
+def segment_end_steps(scenario: Scenario) -> list[int]:
+    root = scenario.robot(scenario.graph.roots[0])
+    script = build_controller(scenario, root.id)
+    return [k for k in script.segment_end_steps if k <= scenario.steps]
+
+
+def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
+    robot = scenario.robot(robot_id)
+    j = record.robot_ids.index(robot_id)
+    modes = [step[j] for step in record.modes]
+    solve = [step[j] for step in record.solve_ms if step[j] is not None]
+    inputs = record.inputs[:, j]
+    follower = robot.leader is not None
+    lyap = lyapunov_check(scenario, record, robot_id)
+    mode_steps: dict[str, int] = {}
+    for mode in modes:
+        mode_steps[mode] = mode_steps.get(mode, 0) + 1
+    return {
+        "leader": robot.leader,
+        "controller": robot.controller if robot.controller != "dual-mode" else f"dual-mode/{robot.terminal}",
+        "final_pose": [float(x) for x in record.poses[-1, j]],
+        "final_error": _errors_at(scenario, record, robot_id, record.steps) if follower else None,
+        "segment_end_errors": (
+            [{"step": k, "t": k * scenario.dt, **_errors_at(scenario, record, robot_id, k)} for k in segment_end_steps(scenario)]
+            if follower else None
+        ),
+        "first_terminal_step": next((k for k, m in enumerate(modes) if m == "terminal"), None),
+        "mode_steps": mode_steps,
+        "input_bound_violations": (
+            None if robot.limits is None else int(sum(not robot.limits.contains(u) for u in inputs))
+        ),
+        "lyapunov_violations": None if lyap is None else lyap[0],
+        "lyapunov_checked": None if lyap is None else lyap[1],
+        "lyapunov_worst_excess": None if lyap is None else lyap[2],
+        "solve_ms": _stats(solve),
+        "cmd_sha256": cmd_sha256(inputs),
+    }
+
+
+def build_summary(scenario: Scenario, record: RunRecord, *, mode: str) -> dict:
+    return {
+        "scenario": scenario.name,
+        "mode": mode,
+        "dt": scenario.dt,
+        "steps": record.steps,
+        "sim_time": record.steps * scenario.dt,
+        "wall_time": record.wall_time,
+        "robots": {rid: robot_summary(scenario, record, rid) for rid in record.robot_ids},
+    }
+
+
+def format_summary(summary: dict) -> str:
+    """A short human-readable table of a summary."""
+    lines = [
+        f"{summary['scenario']} ({summary['mode']}): {summary['steps']} steps of {summary['dt']} = "
+        f"{summary['sim_time']:.1f} sim time in {summary['wall_time']:.2f} s wall",
+        f"{'robot':>6} {'leader':>6} {'controller':>16} {'dx':>8} {'dy':>8} {'dtheta':>8} {'l':>8} {'eta':>8}"
+        f"  {'first X_f':>9} {'U viol':>6} {'Lyap':>7} {'solve ms med/p99':>17}  modes",
+    ]
+    for rid, r in summary["robots"].items():
+        e = r["final_error"]
+        errors = " ".join(f"{e[k]:8.3f}" for k in ("dx", "dy", "dtheta", "l", "eta")) if e else " ".join(["       -"] * 5)
+        solve = f"{r['solve_ms']['median']:.3f}/{r['solve_ms']['p99']:.3f}" if r["solve_ms"] else "-"
+        lyap = "-" if r["lyapunov_violations"] is None else f"{r['lyapunov_violations']}/{r['lyapunov_checked']}"
+        modes = ", ".join(f"{m} {n}" for m, n in sorted(r["mode_steps"].items()))
+        lines.append(
+            f"{rid:>6} {r['leader'] or '-':>6} {r['controller']:>16} {errors}  {str(r['first_terminal_step'] if r['first_terminal_step'] is not None else '-'):>9}"
+            f" {str(r['input_bound_violations'] if r['input_bound_violations'] is not None else '-'):>6} {lyap:>7} {solve:>17}  {modes}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,130 @@
+"""Scenario files: strict loading, overrides, `fleet check` and `fleet run --in-process`."""
+
+import copy
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from conftest import SCENARIOS, scenario_path
+from launch.cli import main
+from launch.scenario import ScenarioError, load, parse
+
+SHIPPED = sorted(p.stem for p in SCENARIOS.glob("*.toml"))
+
+
+def test_the_paper_scenarios_are_shipped():
+    assert set(SHIPPED) >= {"paper-a-track-stop-reverse", "paper-b-reverse-robust", "paper-b-reverse-sbc", "paper-c-chain5"}
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_scenario_checks_and_runs_briefly(name, tmp_path, capsys):
+    assert main(["check", str(scenario_path(name))]) == 0
+    out = tmp_path / "s.json"
+    assert main(["run", str(scenario_path(name)), "--in-process", "--quiet", "--set", "scenario.duration=2.0", "--summary", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert summary["scenario"] == name and summary["mode"] == "in-process"
+    assert summary["sim_time"] == pytest.approx(2.0)
+    assert "robot" in capsys.readouterr().out  # the human-readable table
+
+
+def test_summary_schema(tmp_path):
+    out = tmp_path / "s.json"
+    assert main(["run", str(scenario_path("paper-c-chain5")), "--in-process", "--quiet", "--set", "scenario.duration=3.0", "--summary", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert {"scenario", "mode", "dt", "steps", "sim_time", "wall_time", "robots"} <= summary.keys()
+    keys = {"leader", "controller", "final_pose", "final_error", "segment_end_errors", "first_terminal_step",
+            "mode_steps", "input_bound_violations", "lyapunov_violations", "solve_ms", "cmd_sha256"}
+    for rid, robot in summary["robots"].items():
+        assert keys <= robot.keys(), rid
+        assert len(robot["final_pose"]) == 3 and len(robot["cmd_sha256"]) == 64
+    assert summary["robots"]["1"]["leader"] is None and summary["robots"]["1"]["final_error"] is None
+    assert set(summary["robots"]["2"]["final_error"]) == {"dx", "dy", "dtheta", "l", "eta"}
+    assert set(summary["robots"]["2"]["solve_ms"]) == {"median", "p99", "max"}
+
+
+def test_runs_are_deterministic():
+    from launch.runner import run_in_process
+    from launch.summary import cmd_sha256
+
+    scenario = load(scenario_path("paper-c-chain5"), ["scenario.duration=4.0"])
+    a, b = run_in_process(scenario), run_in_process(scenario)
+    assert [cmd_sha256(a.inputs[:, n]) for n in range(5)] == [cmd_sha256(b.inputs[:, n]) for n in range(5)]
+
+
+def _raw(name="paper-c-chain5"):
+    return tomllib.loads(scenario_path(name).read_text())
+
+
+def _robot(raw, rid):
+    return next(r for r in raw["robots"] if r["id"] == rid)
+
+
+BAD = {
+    "unknown top-level key": (lambda r: r.update(extra=1), "extra"),
+    "unknown robot key": (lambda r: _robot(r, "2").update(colour="red"), "robots.2.colour"),
+    "unknown mpc key": (lambda r: r["defaults"]["mpc"].update(horizon=6), "defaults.mpc.horizon"),
+    "wrong type": (lambda r: r["scenario"].update(dt="fast"), "scenario.dt"),
+    "bool for a number": (lambda r: r["defaults"]["mpc"].update(H=True), "defaults.mpc.H"),
+    "dt <= 0": (lambda r: r["scenario"].update(dt=0.0), "scenario.dt"),
+    "negative duration": (lambda r: r["scenario"].update(duration=-1.0), "scenario.duration"),
+    "H < 1": (lambda r: r["defaults"]["mpc"].update(H=0), "defaults.mpc.H"),
+    "Q not positive": (lambda r: r["defaults"]["mpc"].update(Q=[1.0, 0.0, 1.0]), "defaults.mpc.Q"),
+    "bounds reversed": (lambda r: r["defaults"]["limits"].update(v=[50.0, 15.0]), "defaults.limits.v"),
+    "cycle": (lambda r: (_robot(r, "1").update(controller="dual-mode", leader="5", setpoint=[-20.0, 0.0]), _robot(r, "1").pop("script")), "robots"),
+    "two leaders": (lambda r: r["robots"].append({**copy.deepcopy(_robot(r, "3")), "leader": "1"}), "robots"),
+    "duplicate id": (lambda r: r["robots"].append(copy.deepcopy(_robot(r, "5"))), "robots"),
+    "unknown leader": (lambda r: _robot(r, "3").update(leader="9"), "robots"),
+    "setpoint ahead": (lambda r: _robot(r, "2").update(setpoint=[5.0, 0.0]), "robots.2.setpoint"),
+    "eta out of range": (lambda r: (_robot(r, "2").pop("setpoint"), _robot(r, "2").update(polar_setpoint=[20.0, 0.5])), "robots.2.polar_setpoint"),
+    "l not positive": (lambda r: (_robot(r, "2").pop("setpoint"), _robot(r, "2").update(polar_setpoint=[0.0, 3.14])), "robots.2.polar_setpoint"),
+    "missing pose": (lambda r: _robot(r, "4").pop("pose"), "robots.4.pose"),
+    "pose too short": (lambda r: _robot(r, "4").update(pose=[0.0, 0.0]), "robots.4.pose"),
+    "unknown controller": (lambda r: _robot(r, "4").update(controller="pid"), "robots.4.controller"),
+    "unknown terminal law": (lambda r: r["defaults"]["mpc"].update(terminal="lqr"), "defaults.mpc.terminal"),
+    "script outside U": (lambda r: _robot(r, "1").update(script=[[60.0, 0.0, 5.0]]), "robots.1.script[0]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_scenario_is_rejected_naming_the_field(case, tmp_path, capsys):
+    mutate, field = BAD[case]
+    raw = _raw()
+    mutate(raw)
+    with pytest.raises(ScenarioError) as error:
+        parse(raw)
+    assert str(error.value).startswith(field), str(error.value)
+
+
+def test_bad_file_exits_2_with_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(scenario_path("paper-c-chain5").read_text().replace("H = 6", "H = 0"))
+    for command in (["check"], ["run", "--in-process"]):
+        result = subprocess.run([sys.executable, "-m", "launch.cli", command[0], str(bad), *command[1:]],
+                                capture_output=True, text=True, timeout=120)
+        assert result.returncode == 2, result
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and "defaults.mpc.H" in lines[0], result.stderr
+        assert result.stdout == ""
+
+
+def test_not_toml_and_missing_file_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scenario\n")
+    assert main(["check", str(bad)]) == 2
+    assert main(["check", str(tmp_path / "nope.toml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "not valid TOML" in err[0] and "no such file" in err[1]
+
+
+def test_overrides():
+    scenario = load(scenario_path("paper-c-chain5"), ["scenario.dt=0.1", "defaults.mpc.H=8", "robots.3.pose=[1, 2, 0.5]"])
+    assert scenario.dt == 0.1
+    assert scenario.robot("2").mpc.horizon == 8
+    assert scenario.robot("3").pose == (1.0, 2.0, 0.5)
+    with pytest.raises(ScenarioError, match="^robots.9"):
+        load(scenario_path("paper-c-chain5"), ["robots.9.pose=[0, 0, 0]"])
+    with pytest.raises(ScenarioError, match="^defaults.mpc.horizon"):
+        load(scenario_path("paper-c-chain5"), ["defaults.mpc.horizon=8"])
