@@ -70,9 +70,10 @@ def error_dynamics(gamma: float, l_ij: float, v_j: float) -> tuple[np.ndarray, n
 
 
 class RobustFormationLaw:
-    """u_j = robust(q_i, q_j; memory); the leader's input argument is ignored by design."""
+    """u_j = robust(q_i, q_j; memory): measured poses only, no leader velocity."""
 
     name = "robust"
+    needs_leader_input = False
 
     def __init__(self, params: RobustParams, setpoint: SetPoint, *, dt: float):
         self.params = params
@@ -88,7 +89,7 @@ class RobustFormationLaw:
         e = polar_error(q_i, q_j, self.polar_setpoint)
         return RobustMemory(v=float(u_applied[0]), e_prev=(float(e[0]), float(e[1])))
 
-    def control(self, q_i, q_j, u_i, memory: RobustMemory) -> tuple[np.ndarray, str]:
+    def control(self, q_i, q_j, memory: RobustMemory) -> tuple[np.ndarray, str]:
         v_j = memory.v
         l_ij, eta_ij = separation_bearing(q_i, q_j)
         if abs(v_j) < SINGULAR_SPEED or l_ij < SINGULAR_SPEED:

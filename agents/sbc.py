@@ -45,6 +45,7 @@ class SeparationBearingLaw:
     """u_j = SBC(q_i, q_j, u_i); memoryless."""
 
     name = "sbc"
+    needs_leader_input = True
 
     def __init__(self, params: SBCParams, setpoint: SetPoint, *, dt: float):
         self.params = params
@@ -56,9 +57,9 @@ class SeparationBearingLaw:
     def memory_after(self, q_i, q_j, u_applied):
         return None
 
-    def control(self, q_i, q_j, u_i, memory) -> tuple[np.ndarray, str]:
+    def control(self, q_i, q_j, memory, *, leader_input) -> tuple[np.ndarray, str]:
         k1, k2, d = self.params.k1, self.params.k2, self.params.d
-        v_i, w_i = float(u_i[0]), float(u_i[1])
+        v_i, w_i = float(leader_input[0]), float(leader_input[1])
         l_ij, eta_ij = separation_bearing(q_i, offset_point(q_j, d))
         gamma = eta_ij + q_i[2] - q_j[2]
         s = k1 * (self.l_d - l_ij)

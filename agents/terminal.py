@@ -1,9 +1,11 @@
 """Terminal controllers u_j^T as controllers of their own, and their predicted plans.
 
 A terminal law (SBC, eq. (10)-(11), or robust, eq. (12)) has the interface
-`control(q_i, q_j, u_i, memory) -> (u, status)` with explicit memory
-(`initial_memory()`, `memory_after(q_i, q_j, u_applied)`). Its output is saturated to U
-here, never inside the law.
+`control(q_i, q_j, memory) -> (u, status)` with explicit memory (`initial_memory()`,
+`memory_after(q_i, q_j, u_applied)`). A law that needs the leader's velocity says so with
+`needs_leader_input = True` and is then called `control(q_i, q_j, memory, leader_input=u_i)`;
+the robust law does not, and never receives it. Its output is saturated to U here, never
+inside the law.
 
 Step 2b of the Algorithm transmits u_j^T(l), l = k+1..k+H: the terminal law's own future
 inputs. They are predicted by closing the loop on the model: the follower rolls forward
@@ -24,8 +26,11 @@ def saturate(u: np.ndarray, bounds: InputBounds | None) -> np.ndarray:
 
 
 def terminal_input(law, *, q_i, q_j, u_i, memory, bounds: InputBounds | None) -> tuple[np.ndarray, str]:
-    """u_j^T at (q_i, q_j), saturated to U."""
-    u, status = law.control(q_i, q_j, u_i, memory)
+    """u_j^T at (q_i, q_j), saturated to U; u_i reaches only a law that needs it."""
+    if law.needs_leader_input:
+        u, status = law.control(q_i, q_j, memory, leader_input=u_i)
+    else:
+        u, status = law.control(q_i, q_j, memory)
     return saturate(u, bounds), status
 
 

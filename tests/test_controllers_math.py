@@ -46,7 +46,7 @@ def test_sbc_linearises_l_and_eta_exactly():
     law = SeparationBearingLaw(params, SETPOINT, dt=0.05)
     q_i, u_i = np.array([3.0, 1.0, 0.4]), np.array([20.0, 0.1])
     q_j = np.array([-60.0, -80.0, 0.9])
-    u_j, status = law.control(q_i, q_j, u_i, None)
+    u_j, status = law.control(q_i, q_j, None, leader_input=u_i)
     assert status == "ok"
     h = 1e-5  # central differences: the truncation error shrinks as h^2 (1e-8 here)
 
@@ -99,7 +99,7 @@ def test_robust_law_imposes_the_closed_loop_of_12():
     e = np.array(polar_error(q_i, q_j, SETPOINT.polar))
     e_dot = np.array([-v * math.cos(gamma), v * math.sin(gamma) / l_ij])  # kinematics, leader at rest
     memory = RobustMemory(v=v, e_prev=tuple(e - dt * e_dot))  # so the backward difference is exact
-    u, status = law.control(q_i, q_j, None, memory)
+    u, status = law.control(q_i, q_j, memory)
     assert status == "ok"
     a, w = (u[0] - v) / dt, u[1]
     h = 1e-3
@@ -112,6 +112,6 @@ def test_robust_law_imposes_the_closed_loop_of_12():
 
 def test_robust_law_reports_singular_g():
     law = RobustFormationLaw(RobustParams(1.0, 1.0, 0.5, (0.5, 0.05), 0.0), SETPOINT, dt=0.05)
-    u, status = law.control(np.zeros(3), np.array([-70.0, -70.0, 0.0]), None, law.initial_memory())
+    u, status = law.control(np.zeros(3), np.array([-70.0, -70.0, 0.0]), law.initial_memory())
     assert status == "singular"
     assert np.all(np.isfinite(u))
