@@ -1,6 +1,14 @@
-"""The `fleet` command: `fleet check SCENARIO`, `fleet run SCENARIO --in-process`.
+"""The `fleet` command.
 
-Exit codes: 0 success, 2 bad scenario or arguments (one line naming the field), 1 a run failed.
+    fleet check SCENARIO                         validate a scenario
+    fleet run SCENARIO [--in-process | --mode lockstep|realtime] [--record PATH] [--summary PATH] [--run-dir DIR]
+    fleet router --listen ENDPOINT               one piece by hand (several hosts):
+    fleet world  SCENARIO --connect ENDPOINT --run RUN [--mode ...] [--rtf X] [--expect recorder]
+    fleet agent  SCENARIO --connect ENDPOINT --run RUN --robot ID [--mode ...]
+    fleet record SCENARIO --connect ENDPOINT --run RUN --out PATH
+
+Exit codes: 0 success; 2 bad scenario or arguments (one line naming the field, nothing
+started); 1 a run or process failed; 130 interrupted (launcher).
 """
 
 from __future__ import annotations
@@ -22,13 +30,44 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                        help="override a scenario value (TOML syntax), e.g. scenario.dt=0.1 or robots.2.mpc.H=8")
 
+    def bus_args(p):
+        p.add_argument("--connect", required=True, metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
+        p.add_argument("--run", required=True, metavar="RUN", help="run id shared by every process of the run")
+
+    modes = ("lockstep", "realtime")
     check = sub.add_parser("check", help="validate a scenario file")
     scenario_args(check)
-    run = sub.add_parser("run", help="run a scenario")
+
+    run = sub.add_parser("run", help="run a scenario: the fleet over Zenoh, or --in-process")
     scenario_args(run)
-    run.add_argument("--in-process", action="store_true", help="run the single-process reference runner")
-    run.add_argument("--summary", type=Path, help="write the summary JSON here")
+    run.add_argument("--in-process", action="store_true", help="the single-process reference runner")
+    run.add_argument("--mode", choices=modes, default="lockstep")
+    run.add_argument("--rtf", type=float, default=1.0, help="real-time factor in realtime mode (2 = twice as fast)")
+    run.add_argument("--record", type=Path, help="recording path (default RUN_DIR/run.rrd)")
+    run.add_argument("--summary", type=Path, help="summary JSON path (default RUN_DIR/summary.json)")
+    run.add_argument("--run-dir", type=Path, help="run directory (default runs/<scenario>-<timestamp>-<id>/)")
     run.add_argument("--quiet", action="store_true", help="print no progress")
+
+    router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
+    router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
+
+    world = sub.add_parser("world", help="the world process (plant)")
+    scenario_args(world)
+    bus_args(world)
+    world.add_argument("--mode", choices=modes, default="lockstep")
+    world.add_argument("--rtf", type=float, default=1.0)
+    world.add_argument("--expect", action="append", default=[], choices=["recorder"], help="wait for this role before step 0")
+
+    agent = sub.add_parser("agent", help="one robot")
+    scenario_args(agent)
+    bus_args(agent)
+    agent.add_argument("--robot", required=True)
+    agent.add_argument("--mode", choices=modes, default="lockstep")
+
+    record = sub.add_parser("record", help="record a run into a Rerun .rrd file")
+    scenario_args(record)
+    bus_args(record)
+    record.add_argument("--out", type=Path, required=True)
     return parser
 
 
@@ -37,14 +76,10 @@ def _progress(done: int, total: int) -> None:
         print(f"\r  step {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
 
-def run_command(args) -> int:
+def _in_process(args, scenario) -> int:
     from launch.runner import run_in_process
     from launch.summary import build_summary, format_summary
 
-    scenario = load(args.scenario, args.overrides)
-    if not args.in_process:
-        print("fleet run: distributed runs are not available yet; use --in-process", file=sys.stderr)
-        return 2
     record = run_in_process(scenario, progress=None if args.quiet else _progress)
     summary = build_summary(scenario, record, mode="in-process")
     print(format_summary(summary))
@@ -55,14 +90,77 @@ def run_command(args) -> int:
     return 0
 
 
+def _piece(args, scenario) -> int:
+    """One process of a distributed run: router, world, agent or recorder."""
+    from protocol.process import Stop, die_with_parent, install_stop_handlers, process_logger
+
+    install_stop_handlers()
+    die_with_parent()
+    name = args.command if args.command != "agent" else f"agent-{args.robot}"
+    log = process_logger(name)
+    try:
+        if args.command == "router":
+            from launch.router import run_router
+
+            run_router(listen=args.listen, log=log)
+            return 0
+        from protocol.bus import client_session
+        from protocol.keys import Keys
+
+        keys = Keys(args.run)
+        with client_session(args.connect) as session:
+            if args.command == "world":
+                from world.process import World, WorldAbort
+
+                try:
+                    World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf,
+                          expect=tuple(args.expect)).run()
+                except WorldAbort as error:
+                    log.error("%s", error)
+                    return 1
+                log.info("done")
+                return 0
+            if args.command == "agent":
+                from agents.process import Agent, AgentAbort
+
+                if args.robot not in {r.id for r in scenario.robots}:
+                    print(f"fleet agent: --robot {args.robot!r} is not a robot of {scenario.name}", file=sys.stderr)
+                    return 2
+                try:
+                    outcome = Agent(scenario=scenario, robot_id=args.robot, keys=keys, session=session, log=log, mode=args.mode).run()
+                except AgentAbort as error:
+                    log.error("%s", error)
+                    return 1
+                log.info("%s", outcome)
+                return 0 if outcome == "done" else 1
+            from world.recorder import Recorder
+
+            outcome = Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out)).run()
+            log.info("recording %s closed (%s)", args.out, outcome)
+            return 0
+    except Stop as stop:
+        log.info("stopped by %s", stop)
+        return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        scenario = None if args.command == "router" else load(args.scenario, args.overrides)
         if args.command == "check":
-            scenario = load(args.scenario, args.overrides)
             print(f"{args.scenario}: ok ({len(scenario.robots)} robots, {scenario.steps} steps of {scenario.dt})")
             return 0
-        return run_command(args)
+        if args.command == "run":
+            if args.in_process:
+                return _in_process(args, scenario)
+            if not args.rtf > 0:
+                print("fleet run: --rtf must be > 0", file=sys.stderr)
+                return 2
+            from launch.fleet import run_fleet
+
+            return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
+                             rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet)
+        return _piece(args, scenario)
     except ScenarioError as error:
         print(f"scenario error: {error}", file=sys.stderr)
         return 2

@@ -1,0 +1,208 @@
+"""`fleet agent --robot ID`: one robot in its own OS process, wired to Zenoh.
+
+Per step k (the Algorithm's step, see agents/dualmode.py):
+  receive pose q_j(k) from the world        -> publish state q_j(k) for j's followers (1a)
+  receive the leader's state q_i(k) and its plan u_hat_i(.; k) (sent at k-1; zeros at k = 0)
+  decide with the robot's controller        -> publish cmd u_j(k) to the world,
+                                               plan u_hat_j(.; k+1) to j's followers (2d),
+                                               telemetry (mode, J*, solve time, errors, ...)
+Only what arrives over Zenoh is used. Lockstep waits for every input of step k, so a run is
+deterministic. In real time the robot waits for its leader at most `wait` seconds after its
+own pose; then it uses the last plan it has, shifted to step k (its last input held as the
+tail: the leader's terminal input cannot be computed here), and the leader's state predicted
+from its last state along that plan; telemetry says so ("shifted", "predicted").
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import zenoh
+
+from agents.geometry import formation_errors
+from agents.plans import initial_plan
+from agents.types import Observation
+from launch.controllers import build_controller
+from launch.scenario import Scenario
+from protocol.bus import Inbox, Rejections
+from protocol.keys import WORLD, Keys
+from protocol.messages import Cmd, MessageError, Plan, State, Telemetry, decode, encode, now_ns
+from protocol.process import instance_id
+from world.model import rollout_poses
+
+
+class AgentAbort(RuntimeError):
+    pass
+
+
+class Agent:
+    def __init__(self, *, scenario: Scenario, robot_id: str, keys: Keys, session: zenoh.Session, log: logging.Logger,
+                 mode: str = "lockstep", wait: float | None = None, timeout: float = 60.0):
+        self.scenario, self.robot_id, self.keys, self.session, self.log = scenario, robot_id, keys, session, log
+        self.mode, self.timeout = mode, timeout
+        self.wait = 0.5 * scenario.dt if wait is None else wait
+        self.robot = scenario.robot(robot_id)
+        self.leader = self.robot.leader
+        self.controller = build_controller(scenario, robot_id)
+        self.leader_plan_length = scenario.plan_length(self.leader) if self.leader else None
+        self.rejections = Rejections(log)
+        self.inbox = Inbox(self.rejections)
+        self.k = 0  # the step this robot acts on next
+        self.poses: dict[int, tuple] = {}
+        self.leader_states: dict[int, np.ndarray] = {}
+        self.leader_plans: dict[int, np.ndarray] = {}  # by the first step a plan covers
+        self.finished: str | None = None  # "done" or "abort: ..."
+        self._pose_seen_at: float | None = None
+
+    # ------------------------------------------------------------ bus
+    def _declare(self):
+        keys, rid = self.keys, self.robot_id
+        self.inbox.subscribe(self.session, keys.pose(rid))
+        self.inbox.subscribe(self.session, keys.clock)
+        if self.leader:
+            self.inbox.subscribe(self.session, keys.robot(self.leader, "state"))
+            self.inbox.subscribe(self.session, keys.robot(self.leader, "plan"))
+        block = zenoh.CongestionControl.BLOCK
+        self.pub = {f: self.session.declare_publisher(keys.robot(rid, f), congestion_control=block) for f in ("state", "plan", "cmd", "telemetry")}
+
+    def _handle(self, item) -> None:
+        key, payload, _ = item
+        parsed = self.keys.parse(key)
+        if parsed is None:
+            return
+        family, subject = parsed
+        if payload is None:
+            self.rejections.add(MessageError("size", "oversized payload"), key)
+            return
+        try:
+            if family == "clock":
+                clock = decode(payload, expect="clock", subject=WORLD)
+                if clock.phase in ("done", "abort"):
+                    self.finished = clock.phase if clock.phase == "done" else f"abort: {clock.detail}"
+            elif family == "pose" and subject == self.robot_id:
+                pose = decode(payload, expect="pose", subject=subject)
+                self._check_step(pose.k, pose.k >= self.k and pose.k not in self.poses)
+                self.poses[pose.k] = pose.pose
+            elif family == "state" and subject == self.leader:
+                state = decode(payload, expect="state", subject=subject)
+                self._check_step(state.k, state.k >= self.k and state.k not in self.leader_states)
+                self.leader_states[state.k] = np.array(state.pose)
+            elif family == "plan" and subject == self.leader:
+                plan = decode(payload, expect="plan", subject=subject, plan_length=self.leader_plan_length)
+                self._check_step(plan.k, plan.k >= self.k and plan.k not in self.leader_plans)
+                self.leader_plans[plan.k] = np.array(plan.plan)
+        except MessageError as error:
+            self.rejections.add(error, key)
+
+    AHEAD = 10  # steps: messages stamped further in the future are not kept
+
+    def _check_step(self, k: int, ok: bool) -> None:
+        if not ok or k > self.k + self.AHEAD:  # the past, a replay or a duplicate; or too far ahead
+            raise MessageError("step", f"message for step {k} while robot {self.robot_id} is at step {self.k}")
+
+    # ------------------------------------------------------------ run
+    def run(self) -> str:
+        self._declare()
+        token = self.session.liveliness().declare_token(self.keys.alive("robot", self.robot_id, instance_id()))
+        try:
+            return self._loop()
+        finally:
+            token.undeclare()
+
+    def _loop(self) -> str:
+        last_progress = time.monotonic()
+        while True:
+            item = self.inbox.get(0.05 if self.poses else 0.5)
+            while item is not None:
+                self._handle(item)
+                item = self.inbox.get(0)
+            if self.finished is not None:
+                return self.finished
+            if self._try_step():
+                last_progress = time.monotonic()
+            elif time.monotonic() - last_progress > self.timeout:
+                raise AgentAbort(f"no progress at step {self.k} for {self.timeout:.0f} s")
+
+    def _try_step(self) -> bool:
+        if self.k not in self.poses:
+            newer = [k for k in self.poses if k > self.k]
+            if self.mode != "realtime" or not newer:
+                return False
+            self.k = max(newer)  # real time: it fell behind, act on the newest pose
+        if self.k >= self.scenario.steps:
+            return False  # the world's final pose: nothing to decide
+        k, q_j = self.k, np.array(self.poses[self.k])
+        if self._pose_seen_at is None:
+            self._pose_seen_at = time.monotonic()
+            self.pub["state"].put(encode(State(k=k, t=k * self.scenario.dt, sender=self.robot_id, stamp_ns=now_ns(), pose=tuple(q_j))))
+        leader_pose, leader_plan, plan_source, state_source = self._leader_inputs(k)
+        if self.leader and leader_pose is None:
+            return False  # still waiting for the leader
+        started = time.perf_counter()
+        obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan)
+        decision = self.controller.step(obs)
+        step_ms = (time.perf_counter() - started) * 1e3
+        self._publish(k, q_j, obs, decision, plan_source, state_source, step_ms)
+        self.k += 1
+        self._pose_seen_at = None
+        for store in (self.poses, self.leader_states, self.leader_plans):
+            for old in [s for s in store if s < self.k - 1]:
+                del store[old]
+        return True
+
+    def _leader_inputs(self, k: int):
+        """(q_i(k), u_hat_i(.; k), plan source, state source), or (None, ...) to keep waiting."""
+        if not self.leader:
+            return None, None, "none", "none"
+        plan = initial_plan(self.leader_plan_length) if k == 0 else self.leader_plans.get(k)
+        state = self.leader_states.get(k)
+        if plan is not None and state is not None:
+            return state, plan, "zeros" if k == 0 else "received", "received"
+        overdue = self.mode == "realtime" and time.monotonic() - self._pose_seen_at > self.wait
+        if not overdue:
+            return None, None, "", ""
+        plan_source, state_source = "received", "received"
+        if plan is None:
+            plan, plan_source = self._shifted_plan(k), "shifted"
+        if state is None:
+            state, state_source = self._predicted_state(k), "predicted"
+        if plan is None or state is None:
+            return None, None, "", ""
+        return state, plan, plan_source, state_source
+
+    def _shifted_plan(self, k: int) -> np.ndarray | None:
+        older = [s for s in self.leader_plans if s < k]
+        if not older:
+            return initial_plan(self.leader_plan_length) if k <= 1 else None
+        start = max(older)
+        plan = self.leader_plans[start]
+        shift = min(k - start, len(plan) - 1)
+        return np.vstack([plan[shift:], np.repeat(plan[-1:], shift, axis=0)])
+
+    def _predicted_state(self, k: int) -> np.ndarray | None:
+        older = [s for s in self.leader_states if s < k]
+        if not older:
+            return None
+        start = max(older)
+        plan = self.leader_plans.get(start)
+        if plan is None:
+            return None
+        steps = min(k - start, len(plan))
+        return rollout_poses(self.leader_states[start], plan[:steps], self.scenario.dt)[-1]
+
+    def _publish(self, k, q_j, obs, decision, plan_source, state_source, step_ms) -> None:
+        rid, t = self.robot_id, k * self.scenario.dt
+        self.pub["cmd"].put(encode(Cmd(k=k, t=t, sender=rid, stamp_ns=now_ns(), u=tuple(map(float, decision.u)))))
+        plan = tuple(tuple(map(float, u)) for u in decision.plan)
+        self.pub["plan"].put(encode(Plan(k=k + 1, t=t, sender=rid, stamp_ns=now_ns(), plan=plan)))
+        errors = None
+        if self.leader:
+            errors = formation_errors(obs.leader_pose, q_j, self.robot.setpoint.cartesian, self.robot.setpoint.polar)
+        telemetry = Telemetry(
+            k=k, t=t, sender=rid, stamp_ns=now_ns(), mode=decision.mode, cost=decision.cost, solve_ms=decision.solve_ms,
+            status=decision.status[:256], errors=errors, leader_plan=plan_source, leader_state=state_source,
+            step_ms=step_ms, rejected=self.rejections.nonzero(),
+        )
+        self.pub["telemetry"].put(encode(telemetry))

@@ -1,0 +1,205 @@
+"""`fleet run SCENARIO`: the whole fleet as separate processes over Zenoh.
+
+Starts, in this order: a Zenoh router on a free loopback port, the recorder, one agent per
+robot, then the world (which waits for every robot's and the recorder's liveliness token
+before step 0). The launcher itself watches the bus (clock, poses, telemetry) for progress
+and for the summary. It waits for the world's "done", lets every child exit, stops the
+router, and exits 0 only if every child ended cleanly. On Ctrl-C (SIGINT or SIGTERM) it stops
+world and agents, then the recorder (which closes the recording), then the router.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from launch.runner import RunRecord
+from launch.scenario import Scenario
+from launch.summary import build_summary, format_summary
+from launch.supervisor import Supervisor, free_port, wait_for_port
+from protocol.bus import Inbox, Rejections, client_session
+from protocol.keys import WORLD, Keys
+from protocol.messages import MessageError, decode
+from protocol.process import Stop, process_logger
+
+
+class BusRecord:
+    """Rebuilds the run from what the world and the robots published: poses and the applied
+    commands from the world's pose messages, modes, J* and solve times from telemetry."""
+
+    def __init__(self, scenario: Scenario, keys: Keys, log):
+        self.scenario, self.keys = scenario, keys
+        self.ids = tuple(r.id for r in scenario.robots)
+        K, N = scenario.steps, len(self.ids)
+        self.poses = np.full((K + 1, N, 3), np.nan)
+        self.applied = np.full((K, N, 2), np.nan)
+        self.modes = [["missing"] * N for _ in range(K)]
+        self.costs = [[None] * N for _ in range(K)]
+        self.solve_ms = [[None] * N for _ in range(K)]
+        self.rejected_by_robot: dict[str, dict[str, int]] = {}
+        self.clock = None  # last clock message
+        self.started_at = self.finished_at = None
+        self.rejections = Rejections(log)
+        self.inbox = Inbox(self.rejections)
+
+    def subscribe(self, session: zenoh.Session) -> None:
+        for key in (self.keys.clock, self.keys.all_poses, self.keys.all_robots("telemetry")):
+            self.inbox.subscribe(session, key)
+
+    def pump(self, timeout: float) -> None:
+        item = self.inbox.get(timeout)
+        while item is not None:
+            self._handle(*item)
+            item = self.inbox.get(0)
+
+    def _handle(self, key, payload, recv_ns) -> None:
+        parsed = self.keys.parse(key)
+        if parsed is None or payload is None:
+            return
+        family, subject = parsed
+        if family != "clock" and subject not in self.ids:
+            return
+        try:
+            message = decode(payload, expect=family, subject=subject)
+        except MessageError as error:
+            self.rejections.add(error, key)
+            return
+        K = self.scenario.steps
+        if family == "clock":
+            self.clock = message
+            if message.phase == "start":
+                self.started_at = time.monotonic()
+            elif message.phase in ("done", "abort"):
+                self.finished_at = time.monotonic()
+        elif family == "pose" and 0 <= message.k <= K:
+            n = self.ids.index(subject)
+            self.poses[message.k, n] = message.pose
+            if message.k > 0 and message.u_applied is not None:
+                self.applied[message.k - 1, n] = message.u_applied
+        elif family == "telemetry" and 0 <= message.k < K:
+            n = self.ids.index(subject)
+            self.modes[message.k][n] = message.mode
+            self.costs[message.k][n] = message.cost
+            self.solve_ms[message.k][n] = message.solve_ms
+            self.rejected_by_robot[subject] = message.rejected
+
+    @property
+    def done(self) -> bool:
+        return self.clock is not None and self.clock.phase in ("done", "abort")
+
+    def complete(self) -> bool:
+        return bool(np.isfinite(self.poses).all() and np.isfinite(self.applied).all()
+                    and all("missing" not in row for row in self.modes))
+
+    def run_record(self) -> RunRecord:
+        record = RunRecord(robot_ids=self.ids, poses=self.poses, inputs=self.applied)
+        record.modes, record.costs, record.solve_ms = self.modes, self.costs, self.solve_ms
+        if self.started_at is not None and self.finished_at is not None:
+            record.wall_time = self.finished_at - self.started_at
+        return record
+
+
+def _run_id(scenario: Scenario) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    base = "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in scenario.name)[:40]
+    return f"{base}-{stamp}-{secrets.token_hex(3)}"
+
+
+def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
+              run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool) -> int:
+    log = process_logger("launcher")
+    run_id = _run_id(scenario)
+    run_dir = Path(run_dir) if run_dir is not None else Path("runs") / run_id
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record = record if record is not None else run_dir / "run.rrd"
+    summary_path = summary_path if summary_path is not None else run_dir / "summary.json"
+    keys = Keys(run_id)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
+    supervisor = Supervisor(run_dir)
+    print(f"run {run_id}: {len(scenario.robots)} robots, {mode}, router {endpoint}, run directory {run_dir}", file=sys.stderr)
+    interrupted = False
+    outcome = "incomplete"
+    bus = BusRecord(scenario, keys, log)
+    try:
+        router = supervisor.start("router", ["router", "--listen", endpoint])
+        if not wait_for_port(port, 20.0):
+            raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
+        recorder = supervisor.start("recorder", ["record", *common, "--out", str(record)])
+        agents = [supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode]) for r in scenario.robots]
+        with client_session(endpoint) as session:
+            bus.subscribe(session)
+            world = supervisor.start("world", ["world", *common, "--mode", mode, "--rtf", str(rtf), "--expect", "recorder"])
+            outcome = _watch(bus, supervisor, world, quiet=quiet)
+            if outcome == "done":
+                supervisor.wait(agents + [world], timeout=10.0)
+                supervisor.wait([recorder], timeout=30.0)
+            bus.pump(0.2)
+    except (KeyboardInterrupt, Stop):
+        interrupted = True
+        print("\ninterrupted: stopping the fleet", file=sys.stderr)
+    except RuntimeError as error:
+        print(f"fleet run: {error}", file=sys.stderr)
+    finally:
+        children = supervisor.children
+        others = [c for c in children if c.name not in ("router", "recorder")]
+        supervisor.stop(others)
+        supervisor.stop([c for c in children if c.name == "recorder"], grace=10.0)
+        supervisor.stop([c for c in children if c.name == "router"])
+    failures = supervisor.failed()
+    for child in failures:
+        print(f"{child.name} (pid {child.pid}) ended with {child.describe_exit()}; log: {child.log_path}", file=sys.stderr)
+    summary = None
+    if bus.clock is not None:
+        summary = build_summary(scenario, bus.run_record(), mode=mode)
+        summary["run"] = run_id
+        summary["complete"] = bus.complete()
+        summary["outcome"] = "interrupted" if interrupted else outcome
+        if mode == "realtime":
+            summary["late_commands"] = dict(bus.clock.late)
+            summary["missing_commands"] = dict(bus.clock.missing)
+        summary["rejected_messages"] = bus.rejected_by_robot
+        summary_path.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+        print(format_summary(summary))
+        print(f"summary: {summary_path}\nrecording: {record}")
+    if interrupted:
+        return 130
+    ok = outcome == "done" and not failures and summary is not None and summary["complete"]
+    return 0 if ok else 1
+
+
+def _json_default(value):
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    raise TypeError(type(value))
+
+
+def _watch(bus: BusRecord, supervisor: Supervisor, world, *, quiet: bool) -> str:
+    """Pump the bus until the world says done/abort or a child fails; show progress."""
+    K = bus.scenario.steps
+    last_print, last_k, last_t = 0.0, 0, time.monotonic()
+    while not bus.done:
+        bus.pump(0.1)
+        failed = supervisor.failed()
+        if failed:
+            return "failed: " + ", ".join(f"{c.name} {c.describe_exit()}" for c in failed)
+        if world.process.poll() is not None and not bus.done:
+            bus.pump(0.5)
+            if not bus.done:
+                return f"failed: world {world.describe_exit()}"
+        now = time.monotonic()
+        if not quiet and bus.clock is not None and now - last_print > 0.25:
+            k = bus.clock.k
+            rate = (k - last_k) / (now - last_t) if now > last_t else 0.0
+            print(f"\r  step {k}/{K}  t = {k * bus.scenario.dt:7.2f}  {rate:7.1f} steps/s", end="", file=sys.stderr, flush=True)
+            last_print, last_k, last_t = now, k, now
+    if not quiet:
+        print(file=sys.stderr)
+    return bus.clock.phase if bus.clock.phase == "done" else f"abort: {bus.clock.detail}"

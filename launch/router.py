@@ -1,0 +1,18 @@
+"""`fleet router --listen ENDPOINT`: a Zenoh router, as a Python session in router mode."""
+
+from __future__ import annotations
+
+import time
+
+import zenoh
+
+from protocol.bus import zenoh_config
+
+
+def run_router(*, listen: list[str], log) -> None:
+    """Serve until SIGINT/SIGTERM (protocol.process.Stop)."""
+    with zenoh.open(zenoh_config(mode="router", listen=listen)):
+        log.info("router listening on %s", ", ".join(listen))
+        print(f"router listening on {', '.join(listen)}", flush=True)
+        while True:
+            time.sleep(3600)

@@ -1,0 +1,175 @@
+"""`fleet world`: the plant. It owns the true poses, integrates (1) for every robot with
+world.model.step_poses, is the only publisher of poses, and never runs a controller.
+
+Lockstep (default): publish q(k) for every robot, wait for every robot's cmd(k), integrate
+one dt, repeat. Deterministic: a lockstep run reproduces the in-process reference bit for bit.
+
+Real time: step k is integrated at wall time t0 + (k+1) dt / rtf with the latest command of
+each robot (zero-order hold; 0 before a robot's first command). A cmd(k) that arrives after
+its step was integrated counts as late; one that never arrives counts as missing.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import zenoh
+
+from launch.scenario import Scenario
+from protocol.bus import Inbox, Rejections
+from protocol.keys import WORLD, Keys
+from protocol.messages import Clock, Cmd, MessageError, Pose, decode, encode, now_ns
+from protocol.process import instance_id
+from world.model import step_poses
+
+
+class WorldAbort(RuntimeError):
+    pass
+
+
+class World:
+    def __init__(self, *, scenario: Scenario, keys: Keys, session: zenoh.Session, log: logging.Logger,
+                 mode: str = "lockstep", rtf: float = 1.0, expect: tuple[str, ...] = (), timeout: float = 60.0):
+        self.scenario, self.keys, self.session, self.log = scenario, keys, session, log
+        self.mode, self.rtf, self.timeout = mode, rtf, timeout
+        self.ids = tuple(r.id for r in scenario.robots)
+        self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
+        self.rejections = Rejections(log)
+        self.inbox = Inbox(self.rejections)
+        self.late = {rid: 0 for rid in self.ids}
+        self.missing = {rid: 0 for rid in self.ids}
+        self._cmds: dict[int, dict[str, np.ndarray]] = {}
+        self._applied_steps: set[int] = set()
+        self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # steps integrated without their cmd
+
+    # ------------------------------------------------------------ bus
+    def _publishers(self):
+        block = zenoh.CongestionControl.BLOCK
+        self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=block) for rid in self.ids}
+        self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block)
+
+    def _clock(self, k: int, phase: str, detail: str = "") -> None:
+        message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
+                        steps=self.scenario.steps, late=self.late, missing=self.missing, detail=detail)
+        self._clock_pub.put(encode(message))
+
+    def _publish_poses(self, k: int, poses: np.ndarray, applied: np.ndarray | None) -> None:
+        t = k * self.scenario.dt
+        for n, rid in enumerate(self.ids):
+            u = None if applied is None else (float(applied[n, 0]), float(applied[n, 1]))
+            message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=tuple(map(float, poses[n])), u_applied=u)
+            self._pose_pub[rid].put(encode(message))
+
+    def _drain(self, timeout: float, current: int) -> None:
+        """Read the inbox for up to `timeout` seconds (returns after the first item)."""
+        item = self.inbox.get(timeout)
+        while item is not None:
+            self._handle(item, current)
+            item = self.inbox.get(0)
+
+    def _handle(self, item, current: int) -> None:
+        key, payload, _ = item
+        parsed = self.keys.parse(key)
+        if parsed is None or parsed[0] != "cmd" or parsed[1] not in self.ids:
+            return
+        robot = parsed[1]
+        if payload is None:
+            self.rejections.add(MessageError("size", "oversized payload"), key)
+            return
+        try:
+            cmd = decode(payload, expect="cmd", subject=robot)
+            if cmd.k in self._applied_steps:
+                if cmd.k in self._overdue[robot]:  # real time: it missed its deadline, and arrives now
+                    self._overdue[robot].discard(cmd.k)
+                    self.missing[robot] -= 1
+                    self.late[robot] += 1
+                raise MessageError("step", f"cmd for step {cmd.k}, already integrated")
+            if cmd.k > current:
+                raise MessageError("step", f"cmd for step {cmd.k} while the world is at step {current}")
+            if robot in self._cmds.setdefault(cmd.k, {}):
+                raise MessageError("step", f"second cmd for step {cmd.k}")
+        except MessageError as error:
+            self.rejections.add(error, key)
+            return
+        self._cmds[cmd.k][robot] = np.array(cmd.u)
+
+    # ------------------------------------------------------------ run
+    def wait_for_participants(self) -> None:
+        wanted = {("robot", rid) for rid in self.ids} | {(role, role) for role in self.expect}
+        seen: set[tuple[str, str]] = set()
+        deadline = time.monotonic() + self.timeout
+        while not wanted <= seen:
+            for reply in self.session.liveliness().get(self.keys.prefix + "/alive/**", timeout=1.0):
+                if reply.ok is not None:
+                    parsed = self.keys.parse_alive(str(reply.ok.key_expr))
+                    if parsed:
+                        seen.add((parsed[0], parsed[1]))
+            if time.monotonic() > deadline:
+                raise WorldAbort(f"participants missing after {self.timeout:.0f} s: {sorted(wanted - seen)}")
+            if not wanted <= seen:
+                time.sleep(0.05)
+        self.log.info("all %d robots%s are up", len(self.ids), " and " + ", ".join(self.expect) if self.expect else "")
+
+    def run(self) -> np.ndarray:
+        self.inbox.subscribe(self.session, self.keys.all_robots("cmd"))
+        self._publishers()
+        token = self.session.liveliness().declare_token(self.keys.alive("world", WORLD, instance_id()))
+        try:
+            self.wait_for_participants()
+            return self._loop()
+        finally:
+            token.undeclare()
+
+    def _loop(self) -> np.ndarray:
+        dt, K = self.scenario.dt, self.scenario.steps
+        poses = np.array([r.pose for r in self.scenario.robots], dtype=np.float64)
+        held = np.zeros((len(self.ids), 2))
+        applied = None
+        self._clock(0, "start")
+        start = time.monotonic()
+        for k in range(K):
+            self._publish_poses(k, poses, applied)
+            self._clock(k, "step")
+            if self.mode == "lockstep":
+                inputs = self._wait_lockstep(k)
+            else:
+                inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf)
+            held = inputs
+            applied = inputs
+            self._applied_steps.add(k)
+            self._cmds.pop(k, None)
+            poses = step_poses(poses, inputs, dt)
+        self._publish_poses(K, poses, applied)
+        self._finish_counts(K)
+        self._clock(K, "done")
+        return poses
+
+    def _wait_lockstep(self, k: int) -> np.ndarray:
+        deadline = time.monotonic() + self.timeout
+        while len(self._cmds.get(k, {})) < len(self.ids):
+            if time.monotonic() > deadline:
+                missing = sorted(set(self.ids) - set(self._cmds.get(k, {})))
+                self._clock(k, "abort", f"no cmd for step {k} from {missing} within {self.timeout:.0f} s")
+                raise WorldAbort(f"no cmd for step {k} from robots {missing} within {self.timeout:.0f} s")
+            self._drain(0.5, k)
+        return np.array([self._cmds[k][rid] for rid in self.ids])
+
+    def _wait_realtime(self, k: int, held: np.ndarray, deadline: float) -> np.ndarray:
+        while (remaining := deadline - time.monotonic()) > 0:
+            self._drain(remaining, k)
+        got = self._cmds.get(k, {})
+        inputs = held.copy()
+        for n, rid in enumerate(self.ids):
+            if rid in got:
+                inputs[n] = got[rid]
+            else:
+                self.missing[rid] += 1  # becomes `late` if it still arrives
+                self._overdue[rid].add(k)
+        return inputs
+
+    def _finish_counts(self, K: int) -> None:
+        """Real time: give commands still on their way a moment to arrive (and count as late)."""
+        if self.mode == "realtime":
+            self._drain(0.2, K)

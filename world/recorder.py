@@ -1,0 +1,249 @@
+"""`fleet record`: taps every message of a run and writes one Rerun recording (.rrd).
+
+What it logs, one batch per step (each archetype carries every robot at once):
+  map/robots/body      a circle per robot, coloured by its mode (as the paper draws robots)
+  map/robots/heading   an arrow per robot (its heading), labelled with its id
+  map/trails           each robot's path so far
+  map/predicted        each robot's predicted path: its cmd u(k) then its plan, rolled out on the model
+  map/edges            formation edges leader -> follower
+  map/slots            each follower's desired slot
+  errors/{dx,dy,dtheta,l,eta}     formation errors (3) and e_ij, one series per follower (target 0)
+  formation/{l,eta}, formation/{l,eta}_setpoint   actual value and set point per follower
+  inputs/{v,w} and inputs/{v,w}_limits            applied inputs and the bounds of U
+  mpc/cost (J*), mpc/solve_ms, bus/latency_ms (receive time - send stamp of each cmd)
+  events               start, done, abort
+Timelines: sim_time (the step's t) and wall_time (when the world published the step).
+The blueprint lays out the map beside the time series.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from agents.geometry import formation_errors, separation_bearing
+from launch.scenario import Scenario
+from protocol.bus import Inbox, Rejections
+from protocol.keys import Keys
+from protocol.messages import MessageError, decode
+from protocol.process import instance_id
+from world.model import rollout_poses
+
+MODE_COLOURS = {
+    "script": (160, 160, 160), "feedback": (150, 90, 200), "mpc": (40, 110, 230), "terminal": (40, 170, 80),
+    "relaxed": (240, 150, 30), "fallback": (220, 40, 40), "singular": (0, 0, 0), None: (200, 200, 200),
+}
+TRAIL_POINTS = 200  # per robot, subsampled from the whole path
+CIRCLE = np.array([(math.cos(a), math.sin(a)) for a in np.linspace(0, 2 * math.pi, 25)])
+
+
+@dataclass
+class Step:
+    """What has arrived for one step k."""
+
+    poses: dict[str, tuple] = field(default_factory=dict)
+    stamp_ns: int = 0
+    cmds: dict[str, tuple] = field(default_factory=dict)
+    latency_ms: dict[str, float] = field(default_factory=dict)
+    plans: dict[str, np.ndarray] = field(default_factory=dict)  # plans sent during k (for k+1)
+    telemetry: dict[str, object] = field(default_factory=dict)
+
+
+def blueprint() -> rrb.Blueprint:
+    series = [rrb.TimeSeriesView(origin=f"/{o}", name=o) for o in ("errors", "formation", "inputs", "mpc", "bus")]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial2DView(origin="/map", name="formation map"), rrb.TextLogView(origin="/events", name="events"), row_shares=[5, 1]),
+            rrb.Vertical(*series),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Recorder:
+    def __init__(self, *, scenario: Scenario, keys: Keys, session, log: logging.Logger, path: str):
+        self.scenario, self.keys, self.session, self.log, self.path = scenario, keys, session, log, path
+        self.ids = tuple(r.id for r in scenario.robots)
+        self.followers = tuple(r.id for r in scenario.robots if r.leader is not None)
+        self.rejections = Rejections(log)
+        self.inbox = Inbox(self.rejections)
+        self.steps: dict[int, Step] = {}
+        self.trails = {rid: [] for rid in self.ids}
+        self.logged = -1  # last step logged
+        self.finished: str | None = None
+        self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
+
+    # ------------------------------------------------------------ intake
+    def _handle(self, item) -> None:
+        key, payload, recv_ns = item
+        parsed = self.keys.parse(key)
+        if parsed is None:
+            return
+        family, subject = parsed
+        if payload is None:
+            self.rejections.add(MessageError("size", "oversized payload"), key)
+            return
+        if family != "clock" and subject not in self.ids:
+            return
+        try:
+            message = decode(payload, expect=family, subject=subject,
+                             plan_length=self.plan_lengths.get(subject) if family == "plan" else None)
+        except MessageError as error:
+            self.rejections.add(error, key)
+            return
+        if family == "clock":
+            if message.phase in ("done", "abort"):
+                self.finished = message.phase
+                rr.log("events", rr.TextLog(f"{message.phase} at step {message.k} {message.detail}".strip(),
+                                            level="INFO" if message.phase == "done" else "ERROR"))
+            return
+        k = message.k - 1 if family == "plan" else message.k
+        if k <= self.logged:
+            return  # that step is logged already
+        step = self.steps.setdefault(k, Step())
+        if family == "pose":
+            step.poses[subject] = message.pose
+            step.stamp_ns = max(step.stamp_ns, message.stamp_ns)
+        elif family == "cmd":
+            step.cmds[subject] = message.u
+            step.latency_ms[subject] = (recv_ns - message.stamp_ns) * 1e-6
+        elif family == "plan":
+            step.plans[subject] = np.array(message.plan)
+        elif family == "telemetry":
+            step.telemetry[subject] = message
+
+    def _flush_ready(self, final: bool = False) -> None:
+        """Log complete steps in order. Step k is logged once the poses of step k+2 are all in,
+        which leaves a whole step for k's telemetry and plans to arrive; at the end, everything."""
+        while self.steps:
+            k = min(self.steps)
+            later = self.steps.get(k + 2)
+            if not final and (later is None or len(later.poses) < len(self.ids)):
+                return
+            step = self.steps.pop(k)
+            if len(step.poses) == len(self.ids):
+                self._log_step(k, step)
+            self.logged = k
+
+    # ------------------------------------------------------------ logging
+    def _log_step(self, k: int, step: Step) -> None:
+        sc = self.scenario
+        rr.set_time("sim_time", duration=k * sc.dt)
+        rr.set_time("wall_time", timestamp=step.stamp_ns * 1e-9)
+        q = {rid: np.array(step.poses[rid]) for rid in self.ids}
+        modes = [getattr(step.telemetry.get(rid), "mode", "script" if sc.robot(rid).leader is None else None) for rid in self.ids]
+        colours = [MODE_COLOURS.get(m, MODE_COLOURS[None]) for m in modes]
+        centres = np.array([q[rid][:2] for rid in self.ids])
+        radius = 3.0
+        rr.log("map/robots/body", rr.LineStrips2D([c + radius * CIRCLE for c in centres], colors=colours, radii=0.3))
+        headings = np.array([[math.cos(q[rid][2]), math.sin(q[rid][2])] for rid in self.ids]) * radius
+        rr.log("map/robots/heading", rr.Arrows2D(origins=centres, vectors=headings, colors=colours, labels=list(self.ids), radii=0.4))
+        for rid in self.ids:
+            self.trails[rid].append(q[rid][:2])
+        rr.log("map/trails", rr.LineStrips2D([self._trail(rid) for rid in self.ids], radii=0.2, colors=[(120, 120, 120)]))
+        predicted = []
+        for rid in self.ids:
+            if rid in step.cmds and rid in step.plans:
+                inputs = np.vstack([np.array(step.cmds[rid]).reshape(1, 2), step.plans[rid]])
+                predicted.append(np.vstack([q[rid][:2], rollout_poses(q[rid], inputs, sc.dt)[:, :2]]))
+        if predicted:
+            rr.log("map/predicted", rr.LineStrips2D(predicted, radii=0.25, colors=[(250, 120, 200)]))
+        if self.followers:
+            self._log_formation(q)
+        self._log_series(step, q)
+
+    def _trail(self, rid: str) -> np.ndarray:
+        trail = self.trails[rid]
+        if len(trail) > TRAIL_POINTS:
+            index = np.unique(np.r_[np.linspace(0, len(trail) - 1, TRAIL_POINTS).astype(int), len(trail) - 1])
+            return np.array([trail[i] for i in index])
+        return np.array(trail)
+
+    def _log_formation(self, q) -> None:
+        edges, slots = [], []
+        for rid in self.followers:
+            robot = self.scenario.robot(rid)
+            q_i = q[robot.leader]
+            edges.append([q_i[:2], q[rid][:2]])
+            c, s = math.cos(q_i[2]), math.sin(q_i[2])
+            dx, dy = robot.setpoint.cartesian
+            slots.append([q_i[0] + c * dx - s * dy, q_i[1] + s * dx + c * dy])
+        rr.log("map/edges", rr.LineStrips2D(edges, radii=0.15, colors=[(90, 90, 90)]))
+        rr.log("map/slots", rr.Points2D(slots, radii=1.0, colors=[(250, 200, 0)], labels=[f"slot {f}" for f in self.followers]))
+
+    def _log_series(self, step: Step, q) -> None:
+        sc, followers = self.scenario, self.followers
+        if followers:
+            errors, actual = [], []
+            for rid in followers:
+                robot = sc.robot(rid)
+                errors.append(formation_errors(q[robot.leader], q[rid], robot.setpoint.cartesian, robot.setpoint.polar))
+                actual.append(separation_bearing(q[robot.leader], q[rid]))
+            for name in ("dx", "dy", "dtheta", "l", "eta"):
+                rr.log(f"errors/{name}", rr.Scalars([e[name] for e in errors]))
+            rr.log("formation/l", rr.Scalars([a[0] for a in actual]))
+            rr.log("formation/eta", rr.Scalars([a[1] for a in actual]))
+            rr.log("formation/l_setpoint", rr.Scalars([sc.robot(f).setpoint.l for f in followers]))
+            rr.log("formation/eta_setpoint", rr.Scalars([sc.robot(f).setpoint.eta for f in followers]))
+        nan = float("nan")
+        inputs = [step.cmds.get(rid, (nan, nan)) for rid in self.ids]
+        rr.log("inputs/v", rr.Scalars([u[0] for u in inputs]))
+        rr.log("inputs/w", rr.Scalars([u[1] for u in inputs]))
+        limited = [sc.robot(rid).limits for rid in self.ids if sc.robot(rid).limits is not None]
+        if limited:
+            rr.log("inputs/v_limits", rr.Scalars([min(b.v_min for b in limited), max(b.v_max for b in limited)]))
+            rr.log("inputs/w_limits", rr.Scalars([min(b.w_min for b in limited), max(b.w_max for b in limited)]))
+        telemetry = [step.telemetry.get(rid) for rid in self.ids]
+        rr.log("mpc/cost", rr.Scalars([nan if t is None or t.cost is None else t.cost for t in telemetry]))
+        rr.log("mpc/solve_ms", rr.Scalars([nan if t is None or t.solve_ms is None else t.solve_ms for t in telemetry]))
+        rr.log("bus/latency_ms", rr.Scalars([step.latency_ms.get(rid, nan) for rid in self.ids]))
+
+    def _log_static(self) -> None:
+        ids, followers = list(self.ids), list(self.followers)
+        for name in ("dx", "dy", "dtheta", "l", "eta"):
+            rr.log(f"errors/{name}", rr.SeriesLines(names=[f"{name} {f}" for f in followers]), static=True)
+        for name in ("l", "eta"):
+            rr.log(f"formation/{name}", rr.SeriesLines(names=[f"{name} {f}" for f in followers]), static=True)
+            rr.log(f"formation/{name}_setpoint", rr.SeriesLines(names=[f"{name}^d {f}" for f in followers], widths=0.5), static=True)
+        for name in ("v", "w"):
+            rr.log(f"inputs/{name}", rr.SeriesLines(names=[f"{name} {r}" for r in ids]), static=True)
+            rr.log(f"inputs/{name}_limits", rr.SeriesLines(names=[f"{name} min", f"{name} max"], colors=[(200, 60, 60)] * 2, widths=0.5), static=True)
+        for entity, label in (("mpc/cost", "J*"), ("mpc/solve_ms", "solve ms"), ("bus/latency_ms", "cmd latency ms")):
+            rr.log(entity, rr.SeriesLines(names=[f"{label} {r}" for r in ids]), static=True)
+
+    # ------------------------------------------------------------ run
+    def run(self) -> str:
+        rr.init("formation-fleet", recording_id=self.keys.run)
+        rr.save(self.path, default_blueprint=blueprint())
+        self._log_static()
+        rr.log("events", rr.TextLog(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots"))
+        self.inbox.subscribe(self.session, self.keys.everything)
+        token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
+        try:
+            while self.finished is None:
+                item = self.inbox.get(0.2)
+                while item is not None:
+                    self._handle(item)
+                    item = self.inbox.get(0)
+                self._flush_ready()
+            return self.finished
+        finally:
+            token.undeclare()
+            self.close()
+
+    def close(self) -> None:
+        """Log what has arrived and close the file (its footer makes `rerun rrd verify` pass)."""
+        item = self.inbox.get(0.05)
+        while item is not None:
+            self._handle(item)
+            item = self.inbox.get(0)
+        self._flush_ready(final=True)
+        if self.rejections.nonzero():
+            rr.log("events", rr.TextLog(f"rejected messages: {self.rejections.nonzero()}", level="WARN"))
+        rr.disconnect()
