@@ -63,6 +63,7 @@ def _parser() -> argparse.ArgumentParser:
     bus_args(agent)
     agent.add_argument("--robot", required=True)
     agent.add_argument("--mode", choices=modes, default="lockstep")
+    agent.add_argument("--rtf", type=float, default=1.0, help="real-time factor (sets how long it waits for its leader)")
 
     record = sub.add_parser("record", help="record a run into a Rerun .rrd file")
     scenario_args(record)
@@ -127,7 +128,8 @@ def _piece(args, scenario) -> int:
                     print(f"fleet agent: --robot {args.robot!r} is not a robot of {scenario.name}", file=sys.stderr)
                     return 2
                 try:
-                    outcome = Agent(scenario=scenario, robot_id=args.robot, keys=keys, session=session, log=log, mode=args.mode).run()
+                    outcome = Agent(scenario=scenario, robot_id=args.robot, keys=keys, session=session, log=log, mode=args.mode,
+                                    wait=0.5 * scenario.dt / args.rtf).run()
                 except AgentAbort as error:
                     log.error("%s", error)
                     return 1

@@ -133,7 +133,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         if not wait_for_port(port, 20.0):
             raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
         recorder = supervisor.start("recorder", ["record", *common, "--out", str(record)])
-        agents = [supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode]) for r in scenario.robots]
+        agents = [supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode, "--rtf", str(rtf)]) for r in scenario.robots]
         with client_session(endpoint) as session:
             bus.subscribe(session)
             world = supervisor.start("world", ["world", *common, "--mode", mode, "--rtf", str(rtf), "--expect", "recorder"])

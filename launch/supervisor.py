@@ -3,6 +3,7 @@ stopped by PID (SIGINT, a bounded wait, then SIGKILL)."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -68,6 +69,7 @@ class Supervisor:
         log.close()
         child = Child(name, process, log_path)
         self.children.append(child)
+        (self.run_dir / "pids.json").write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
         return child
 
     def failed(self) -> list[Child]:

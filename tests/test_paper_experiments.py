@@ -5,20 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from agents.geometry import separation_bearing, wrap
-from agents.sbc import offset_point
-from launch.controllers import terminal_law
 from conftest import reference_run, two_robot_raw
-
-
-def offset_point_errors(scenario, record, robot_id="j"):
-    """SBC's own outputs at the end of a run: l and eta of the offset point against its set point."""
-    robot = scenario.robot(robot_id)
-    law = terminal_law(robot, scenario.dt)
-    i, j = record.robot_ids.index(robot.leader), record.robot_ids.index(robot_id)
-    q_i, q_j = record.poses[-1, i], record.poses[-1, j]
-    l_ij, eta_ij = separation_bearing(q_i, offset_point(q_j, robot.sbc.d))
-    return law.l_d - l_ij, wrap(law.eta_d - eta_ij), wrap(q_i[2] - q_j[2])
+from criteria import CRITERIA, sbc_offset_point_errors
 
 
 def test_sbc_converges_behind_a_leader_moving_forward(run_raw):
@@ -29,42 +17,29 @@ def test_sbc_converges_behind_a_leader_moving_forward(run_raw):
         defaults={"sbc": {"k1": 1.0, "k2": 1.0, "d": 10.0}},
         duration=40.0,
     )
-    scenario, record, _ = run_raw(raw)
-    e_l, e_eta, dtheta = offset_point_errors(scenario, record)
+    scenario, _, summary = run_raw(raw)
+    e_l, e_eta, dtheta = sbc_offset_point_errors(scenario, summary)
     assert abs(e_l) < 1e-6 and abs(e_eta) < 1e-6
     assert abs(dtheta) < 0.1  # the internal dynamics (21) stay stable when v_i > 0
 
 
 def test_sbc_fails_behind_a_leader_moving_backward():
     """Remark 4.11 reproduced on paper-b-reverse-sbc: l and eta converge, the heading flips by pi."""
-    scenario, record, summary = reference_run("paper-b-reverse-sbc")
-    e_l, e_eta, dtheta = offset_point_errors(scenario, record)
-    assert abs(e_l) < 1e-6 and abs(e_eta) < 1e-6
-    assert abs(dtheta) > math.pi - 0.05
+    scenario, _, summary = reference_run("paper-b-reverse-sbc")
+    CRITERIA["paper-b-reverse-sbc"](scenario, summary)
     assert abs(summary["robots"]["j"]["final_error"]["dtheta"]) > math.pi - 0.05
 
 
 def test_robust_controller_follows_a_leader_moving_backward():
     scenario, record, summary = reference_run("paper-b-reverse-robust")
-    err = summary["robots"]["j"]["final_error"]
-    assert abs(err["l"]) <= 1.0
-    assert abs(err["eta"]) <= 0.01
-    assert abs(err["dtheta"]) <= 0.05
+    CRITERIA["paper-b-reverse-robust"](scenario, summary)
     assert np.all(np.isfinite(record.poses)) and np.all(np.isfinite(record.inputs))
-    assert summary["robots"]["j"]["mode_steps"] == {"feedback": scenario.steps}
 
 
 def test_conventional_mpc_tracks_stops_and_reverses():
     """Section V-A: one conventional MPC through forward, stop and backward phases."""
     scenario, record, summary = reference_run("paper-a-track-stop-reverse")
-    follower = summary["robots"]["2"]
-    ends = follower["segment_end_errors"]
-    assert [e["step"] for e in ends] == [150, 300, 450]
-    for end in ends:
-        assert math.hypot(end["dx"], end["dy"]) <= 2.0, end
-        assert abs(end["dtheta"]) <= 0.2, end
-    assert follower["mode_steps"] == {"mpc": scenario.steps}
-    assert follower["input_bound_violations"] == 0
+    CRITERIA["paper-a-track-stop-reverse"](scenario, summary)
     # the follower really did drive backward in the last phase
     assert np.all(record.inputs[-50:, 1, 0] < 0)
 
@@ -76,14 +51,7 @@ def chain():
 
 def test_dual_mode_chain_converges_within_U(chain):
     scenario, record, summary = chain
-    for rid in ("2", "3", "4", "5"):
-        robot = summary["robots"][rid]
-        assert robot["first_terminal_step"] is not None, rid
-        err = robot["final_error"]
-        assert abs(err["dx"]) <= 0.5 and abs(err["dy"]) <= 0.5, (rid, err)
-        assert abs(err["dtheta"]) <= 0.05, (rid, err)
-        assert robot["input_bound_violations"] == 0, rid
-        assert robot["mode_steps"].get("fallback", 0) == 0, rid
+    CRITERIA["paper-c-chain5"](scenario, summary)
     v, w = record.inputs[:, 1:, 0], record.inputs[:, 1:, 1]
     assert v.min() >= 15.0 and v.max() <= 50.0 and np.abs(w).max() <= 0.3
 

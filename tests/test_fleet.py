@@ -1,0 +1,108 @@
+"""The fleet over Zenoh, started through the launcher on loopback: real processes, hard timeouts,
+and a check after each run that none of them is left."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from conftest import reference_run, scenario_path
+from criteria import CRITERIA
+from fleet_helpers import FLEET, assert_none_left, read_recording, run_fleet, summary_of, verify_recording
+from launch.supervisor import free_port
+
+pytestmark = pytest.mark.fleet
+
+
+def assert_same_as_reference(name: str, summary: dict) -> None:
+    _, _, reference = reference_run(name)
+    for rid, robot in reference["robots"].items():
+        assert summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid
+        assert summary["robots"][rid]["final_pose"] == robot["final_pose"], rid
+
+
+@pytest.fixture(scope="module")
+def chain_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("chain")
+    result = run_fleet(run_dir, "paper-c-chain5")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return run_dir
+
+
+def test_lockstep_chain_is_bit_identical_to_the_in_process_run(chain_run):
+    summary = summary_of(chain_run)
+    assert summary["mode"] == "lockstep" and summary["complete"] and summary["outcome"] == "done"
+    assert_same_as_reference("paper-c-chain5", summary)
+    scenario, _, _ = reference_run("paper-c-chain5")
+    CRITERIA["paper-c-chain5"](scenario, summary)
+
+
+def test_the_recording_verifies_and_holds_every_step(chain_run):
+    path = chain_run / "run.rrd"
+    result = verify_recording(path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    frame = read_recording(path, free_port())
+    scenario, _, _ = reference_run("paper-c-chain5")
+    K, N = scenario.steps, len(scenario.robots)
+    poses = frame["/map/robots/heading:Arrows2D:origins"].dropna()
+    assert len(poses) == K + 1  # q(0) .. q(K)
+    assert all(len(row) == N for row in poses)
+    # the final poses in the recording are the world's
+    final = np.array(list(poses.iloc[-1]))
+    expected = np.array([r["final_pose"][:2] for r in summary_of(chain_run)["robots"].values()])
+    np.testing.assert_allclose(final, expected, rtol=0, atol=1e-4)  # stored as float32 by rerun
+    plans = frame["/map/predicted:LineStrips2D:strips"].dropna()
+    assert len(plans) == K and all(len(row) == N for row in plans)  # every robot's plan at every step
+    for name in ("dx", "dy", "dtheta", "l", "eta"):
+        errors = frame[f"/errors/{name}:Scalars:scalars"].dropna()
+        assert len(errors) == K + 1 and all(len(row) == N - 1 for row in errors), name
+    solve = frame["/mpc/solve_ms:Scalars:scalars"].dropna()
+    assert len(solve) == K + 1
+
+
+@pytest.mark.parametrize("name", ["paper-a-track-stop-reverse", "paper-b-reverse-robust", "paper-b-reverse-sbc"])
+def test_every_paper_scenario_distributed_meets_its_criteria(name, tmp_path):
+    result = run_fleet(tmp_path, name)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = summary_of(tmp_path)
+    scenario, _, _ = reference_run(name)
+    CRITERIA[name](scenario, summary)
+    assert_same_as_reference(name, summary)
+
+
+def test_realtime_chain_at_dt_0_1_has_no_late_commands(tmp_path):
+    result = run_fleet(tmp_path, "paper-c-chain5", "--mode", "realtime", "--set", "scenario.dt=0.1", "--set", "scenario.duration=8.0")
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = summary_of(tmp_path)
+    assert summary["mode"] == "realtime" and summary["complete"]
+    assert summary["steps"] == 80
+    assert set(summary["late_commands"]) == {"1", "2", "3", "4", "5"}
+    assert all(n == 0 for n in summary["late_commands"].values()), summary["late_commands"]
+    assert all(n == 0 for n in summary["missing_commands"].values()), summary["missing_commands"]
+    assert 7.5 < summary["wall_time"] < 12.0  # it really ran at wall-clock rate
+
+
+def test_ctrl_c_stops_everything_and_keeps_the_recording(tmp_path):
+    command = [*FLEET, "run", str(scenario_path("paper-c-chain5")), "--run-dir", str(tmp_path), "--quiet", "--mode", "realtime"]
+    launcher = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        start = time.monotonic()
+        while not (tmp_path / "run.rrd").exists() or time.monotonic() - start < 6.0:  # mid-run: ~6 s in
+            assert launcher.poll() is None, launcher.communicate()
+            assert time.monotonic() - start < 60
+            time.sleep(0.2)
+        launcher.send_signal(signal.SIGINT)
+        _, err = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        assert_none_left(tmp_path)
+    assert launcher.returncode == 130, err[-2000:]
+    assert verify_recording(tmp_path / "run.rrd").returncode == 0
+    frame = read_recording(tmp_path / "run.rrd", free_port())
+    assert len(frame["/map/robots/heading:Arrows2D:origins"].dropna()) > 5
+    assert summary_of(tmp_path)["outcome"] == "interrupted"
