@@ -55,6 +55,7 @@ class Agent:
         self.leader_plans: dict[int, np.ndarray] = {}  # by the first step a plan covers
         self.finished: str | None = None  # "done" or "abort: ..."
         self._pose_seen_at: float | None = None
+        self.controller_cpu_s = 0.0
 
     # ------------------------------------------------------------ bus
     def _declare(self):
@@ -112,6 +113,12 @@ class Agent:
             token.undeclare()
 
     def _loop(self) -> str:
+        try:
+            return self._loop_inner()
+        finally:
+            self.log.info("cpu: total %.3f s, controller %.3f s, steps %d", time.process_time(), self.controller_cpu_s, self.k)
+
+    def _loop_inner(self) -> str:
         last_progress = time.monotonic()
         while True:
             item = self.inbox.get(0.05 if self.poses else 0.5)
@@ -140,10 +147,11 @@ class Agent:
         leader_pose, leader_plan, plan_source, state_source = self._leader_inputs(k)
         if self.leader and leader_pose is None:
             return False  # still waiting for the leader
-        started = time.perf_counter()
+        started, cpu0 = time.perf_counter(), time.process_time()
         obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan)
         decision = self.controller.step(obs)
         step_ms = (time.perf_counter() - started) * 1e3
+        self.controller_cpu_s += time.process_time() - cpu0
         self._publish(k, q_j, obs, decision, plan_source, state_source, step_ms)
         self.k += 1
         self._pose_seen_at = None
@@ -203,6 +211,7 @@ class Agent:
         telemetry = Telemetry(
             k=k, t=t, sender=rid, stamp_ns=now_ns(), mode=decision.mode, cost=decision.cost, solve_ms=decision.solve_ms,
             status=decision.status[:256], errors=errors, leader_plan=plan_source, leader_state=state_source,
-            step_ms=step_ms, rejected=self.rejections.nonzero(),
+            step_ms=step_ms, cpu_s=time.process_time(), rejected=self.rejections.nonzero(),
+
         )
         self.pub["telemetry"].put(encode(telemetry))

@@ -6,6 +6,7 @@
     fleet world  SCENARIO --connect ENDPOINT --run RUN [--mode ...] [--rtf X] [--expect recorder]
     fleet agent  SCENARIO --connect ENDPOINT --run RUN --robot ID [--mode ...]
     fleet record SCENARIO --connect ENDPOINT --run RUN --out PATH
+    fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
 
 Exit codes: 0 success; 2 bad scenario or arguments (one line naming the field, nothing
 started); 1 a run or process failed; 130 interrupted (launcher).
@@ -57,6 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     world.add_argument("--mode", choices=modes, default="lockstep")
     world.add_argument("--rtf", type=float, default=1.0)
     world.add_argument("--expect", action="append", default=[], choices=["recorder"], help="wait for this role before step 0")
+    world.add_argument("--timing", type=Path, help="write per-step timing (JSON) here at the end")
 
     agent = sub.add_parser("agent", help="one robot")
     scenario_args(agent)
@@ -69,7 +71,22 @@ def _parser() -> argparse.ArgumentParser:
     scenario_args(record)
     bus_args(record)
     record.add_argument("--out", type=Path, required=True)
+
+    compare = sub.add_parser("compare", help="are two runs' commands and final poses identical?")
+    compare.add_argument("summaries", type=Path, nargs=2)
     return parser
+
+
+def _compare(a_path: Path, b_path: Path) -> int:
+    a, b = (json.loads(p.read_text()) for p in (a_path, b_path))
+    same = a["robots"].keys() == b["robots"].keys()
+    for rid in a["robots"]:
+        ra, rb = a["robots"][rid], b["robots"].get(rid, {})
+        equal = ra["cmd_sha256"] == rb.get("cmd_sha256") and ra["final_pose"] == rb.get("final_pose")
+        same &= equal
+        print(f"robot {rid}: {'identical' if equal else 'DIFFERENT'} ({a['mode']} vs {b['mode']}, cmd_sha256 {ra['cmd_sha256'][:16]}...)")
+    print("bit-identical" if same else "the runs differ")
+    return 0 if same else 1
 
 
 def _progress(done: int, total: int) -> None:
@@ -113,12 +130,16 @@ def _piece(args, scenario) -> int:
             if args.command == "world":
                 from world.process import World, WorldAbort
 
+                world = World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf,
+                              expect=tuple(args.expect))
                 try:
-                    World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf,
-                          expect=tuple(args.expect)).run()
+                    world.run()
                 except WorldAbort as error:
                     log.error("%s", error)
                     return 1
+                finally:
+                    if args.timing is not None:
+                        args.timing.write_text(json.dumps(world.timing()) + "\n")
                 log.info("done")
                 return 0
             if args.command == "agent":
@@ -147,6 +168,8 @@ def _piece(args, scenario) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.command == "compare":
+        return _compare(*args.summaries)
     try:
         scenario = None if args.command == "router" else load(args.scenario, args.overrides)
         if args.command == "check":

@@ -43,7 +43,9 @@ class BusRecord:
         self.costs = [[None] * N for _ in range(K)]
         self.solve_ms = [[None] * N for _ in range(K)]
         self.rejected_by_robot: dict[str, dict[str, int]] = {}
+        self.cpu_s: dict[str, list[tuple[int, float]]] = {rid: [] for rid in self.ids}  # (k, cpu_s): first and last
         self.clock = None  # last clock message
+        self.progress = 0  # the latest step whose pose was seen
         self.started_at = self.finished_at = None
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)
@@ -79,6 +81,7 @@ class BusRecord:
                 self.finished_at = time.monotonic()
         elif family == "pose" and 0 <= message.k <= K:
             n = self.ids.index(subject)
+            self.progress = max(self.progress, message.k)
             self.poses[message.k, n] = message.pose
             if message.k > 0 and message.u_applied is not None:
                 self.applied[message.k - 1, n] = message.u_applied
@@ -88,6 +91,11 @@ class BusRecord:
             self.costs[message.k][n] = message.cost
             self.solve_ms[message.k][n] = message.solve_ms
             self.rejected_by_robot[subject] = message.rejected
+            marks = self.cpu_s[subject]
+            if len(marks) < 2:
+                marks.append((message.k, message.cpu_s))
+            else:
+                marks[1] = max(marks[1], (message.k, message.cpu_s))
 
     @property
     def done(self) -> bool:
@@ -136,7 +144,8 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         agents = [supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode, "--rtf", str(rtf)]) for r in scenario.robots]
         with client_session(endpoint) as session:
             bus.subscribe(session)
-            world = supervisor.start("world", ["world", *common, "--mode", mode, "--rtf", str(rtf), "--expect", "recorder"])
+            world = supervisor.start("world", ["world", *common, "--mode", mode, "--rtf", str(rtf), "--expect", "recorder",
+                                               "--timing", str(run_dir / "timing.json")])
             outcome = _watch(bus, supervisor, world, quiet=quiet)
             if outcome == "done":
                 supervisor.wait(agents + [world], timeout=10.0)
@@ -166,6 +175,11 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
             summary["late_commands"] = dict(bus.clock.late)
             summary["missing_commands"] = dict(bus.clock.missing)
         summary["rejected_messages"] = bus.rejected_by_robot
+        summary["processes"] = supervisor.resources()
+        for rid, marks in bus.cpu_s.items():
+            if len(marks) == 2 and marks[1][0] > marks[0][0]:
+                (k0, c0), (k1, c1) = marks
+                summary["robots"][rid]["cpu_ms_per_step"] = (c1 - c0) / (k1 - k0) * 1e3
         summary_path.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
         print(format_summary(summary))
         print(f"summary: {summary_path}\nrecording: {record}")
@@ -190,13 +204,13 @@ def _watch(bus: BusRecord, supervisor: Supervisor, world, *, quiet: bool) -> str
         failed = supervisor.failed()
         if failed:
             return "failed: " + ", ".join(f"{c.name} {c.describe_exit()}" for c in failed)
-        if world.process.poll() is not None and not bus.done:
+        if supervisor.poll(world) is not None and not bus.done:
             bus.pump(0.5)
             if not bus.done:
                 return f"failed: world {world.describe_exit()}"
         now = time.monotonic()
         if not quiet and bus.clock is not None and now - last_print > 0.25:
-            k = bus.clock.k
+            k = bus.progress
             rate = (k - last_k) / (now - last_t) if now > last_t else 0.0
             print(f"\r  step {k}/{K}  t = {k * bus.scenario.dt:7.2f}  {rate:7.1f} steps/s", end="", file=sys.stderr, flush=True)
             last_print, last_k, last_t = now, k, now

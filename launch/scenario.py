@@ -29,6 +29,7 @@ from agents.robust import RobustParams
 from agents.sbc import SBCParams
 from agents.script import Segment
 from agents.types import InputBounds
+from protocol.keys import NAME
 
 CONTROLLERS = ("script", "mpc", "dual-mode", "robust", "sbc")
 TERMINAL_LAWS = ("robust", "sbc")
@@ -258,6 +259,8 @@ def _script(value: Any, field: str, limits: InputBounds | None) -> tuple[Segment
 def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
     table = _table(raw, f"robots[{index}]")
     rid = _string(_require(table, "id", f"robots[{index}].id"), f"robots[{index}].id")
+    if not NAME.match(rid):
+        raise ScenarioError(f"robots[{index}].id", f"{rid!r} must be 1-64 characters of A-Z a-z 0-9 _ - (it names Zenoh keys)")
     where = f"robots.{rid}"
     _check_keys(table, _ROBOT_KEYS, where)
     pose = _vector(_require(table, "pose", f"{where}.pose"), f"{where}.pose", 3)

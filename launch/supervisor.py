@@ -1,5 +1,5 @@
 """Child processes of a fleet run: started with subprocess (never fork), logged to files,
-stopped by PID (SIGINT, a bounded wait, then SIGKILL)."""
+stopped by PID (SIGINT, a bounded wait, then SIGKILL), reaped with their resource usage."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocol.process import PARENT_ENV
@@ -39,13 +39,20 @@ class Child:
     name: str
     process: subprocess.Popen
     log_path: Path
+    cpu_s: float | None = None  # user + system, known once reaped
+    maxrss_mb: float | None = None
+    killed: bool = field(default=False)  # SIGKILLed after the grace period
 
     @property
     def pid(self) -> int:
         return self.process.pid
 
+    @property
+    def returncode(self) -> int | None:
+        return self.process.returncode
+
     def describe_exit(self) -> str:
-        code = self.process.returncode
+        code = self.returncode
         if code is None:
             return "running"
         if code < 0:
@@ -60,45 +67,58 @@ class Supervisor:
 
     def start(self, name: str, args: list[str]) -> Child:
         log_path = self.run_dir / f"{name}.log"
-        log = open(log_path, "wb")
-        env = {**os.environ, PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
-        process = subprocess.Popen(
-            [sys.executable, "-m", "launch.cli", *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=env, start_new_session=True,  # our own signals only: the launcher decides the order
-        )
-        log.close()
+        with open(log_path, "wb") as log:
+            env = {**os.environ, PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+            process = subprocess.Popen(
+                [sys.executable, "-m", "launch.cli", *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=env, start_new_session=True,  # our own signals only: the launcher decides the order
+            )
         child = Child(name, process, log_path)
         self.children.append(child)
         (self.run_dir / "pids.json").write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
         return child
 
+    def poll(self, child: Child) -> int | None:
+        """Reap the child if it has exited (keeping its rusage); its return code or None."""
+        if child.returncode is not None:
+            return child.returncode
+        try:
+            pid, status, usage = os.wait4(child.pid, os.WNOHANG)
+        except ChildProcessError:
+            return child.process.poll()
+        if pid == 0:
+            return None
+        child.process.returncode = os.waitstatus_to_exitcode(status)
+        child.cpu_s = usage.ru_utime + usage.ru_stime
+        child.maxrss_mb = usage.ru_maxrss / 1024.0
+        return child.returncode
+
+    def wait(self, children: list[Child], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while any(self.poll(c) is None for c in children):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        return True
+
     def failed(self) -> list[Child]:
-        return [c for c in self.children if c.process.poll() not in (None, 0)]
+        return [c for c in self.children if self.poll(c) not in (None, 0)]
 
     def stop(self, children: list[Child], *, grace: float = 3.0) -> None:
         """SIGINT each running child, wait up to `grace` seconds, then SIGKILL the rest."""
         for child in children:
-            if child.process.poll() is None:
+            if self.poll(child) is None:
                 try:
-                    child.process.send_signal(signal.SIGINT)
+                    os.kill(child.pid, signal.SIGINT)
                 except ProcessLookupError:
                     pass
-        deadline = time.monotonic() + grace
-        for child in children:
-            try:
-                child.process.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                child.process.kill()
-                child.process.wait()
+        if not self.wait(children, grace):
+            for child in children:
+                if self.poll(child) is None:
+                    child.killed = True
+                    os.kill(child.pid, signal.SIGKILL)
+            self.wait(children, 5.0)
 
-    def wait(self, children: list[Child], timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        for child in children:
-            try:
-                child.process.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                return False
-        return True
-
-    def stop_all(self, grace: float = 3.0) -> None:
-        self.stop(self.children, grace=grace)
+    def resources(self) -> dict[str, dict]:
+        return {c.name: {"pid": c.pid, "exit": c.describe_exit(), "cpu_s": c.cpu_s, "maxrss_mb": c.maxrss_mb,
+                         "killed_after_grace": c.killed} for c in self.children}

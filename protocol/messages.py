@@ -59,8 +59,9 @@ class Pose(Message):
 
 @dataclass(frozen=True)
 class Clock(Message):
-    """World -> all, on world/clock: "start" before step 0, "step" with every step, then "done"
-    (after the final poses) or "abort". late/missing: per-robot command counts (real-time mode)."""
+    """World -> all, on world/clock: "start" before step 0, then "done" (after the final poses)
+    or "abort" (with `detail`). late/missing: per-robot command counts (real-time mode). Progress
+    within a run is the poses' k. ("step" is reserved for a per-step clock.)"""
 
     TYPE: ClassVar[str] = "clock"
     phase: str
@@ -100,8 +101,9 @@ class Cmd(Message):
 class Telemetry(Message):
     """What robot j did at step k. Robot j -> observers, on robot/<j>/telemetry.
     leader_plan: "received", "zeros" (k = 0), "shifted" (stale or missing, last one shifted),
-    "none" (root). leader_state: "received", "predicted", "none". rejected: bad messages this
-    robot has dropped so far, by reason."""
+    "none" (root). leader_state: "received", "predicted", "none". step_ms: the controller's wall
+    time this step; cpu_s: the process's CPU time so far; rejected: bad messages this robot has
+    dropped so far, by reason."""
 
     TYPE: ClassVar[str] = "telemetry"
     mode: str
@@ -112,6 +114,7 @@ class Telemetry(Message):
     leader_plan: str
     leader_state: str
     step_ms: float
+    cpu_s: float
     rejected: dict[str, int]
 
 
@@ -166,6 +169,8 @@ def _str(value, name, options=None, limit=256):
 
 
 def _vector(value, name, n):
+    if type(value) is list and len(value) == n and all(type(x) is float for x in value) and all(map(math.isfinite, value)):
+        return tuple(value)  # the common case, checked in one pass; the rest says what is wrong
     if type(value) is not list:
         raise MessageError("value", f"{name} must be a list")
     if len(value) != n:
@@ -217,7 +222,7 @@ _FIELDS = {
                   "status": lambda v, n: _str(v, n, limit=256), "errors": _optional(_errors),
                   "leader_plan": lambda v, n: _str(v, n, ("received", "zeros", "shifted", "none")),
                   "leader_state": lambda v, n: _str(v, n, ("received", "predicted", "none")),
-                  "step_ms": _float, "rejected": _counts},
+                  "step_ms": _float, "cpu_s": _float, "rejected": _counts},
 }
 
 

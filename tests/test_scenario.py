@@ -75,6 +75,7 @@ BAD = {
     "bounds reversed": (lambda r: r["defaults"]["limits"].update(v=[50.0, 15.0]), "defaults.limits.v"),
     "cycle": (lambda r: (_robot(r, "1").update(controller="dual-mode", leader="5", setpoint=[-20.0, 0.0]), _robot(r, "1").pop("script")), "robots"),
     "two leaders": (lambda r: r["robots"].append({**copy.deepcopy(_robot(r, "3")), "leader": "1"}), "robots"),
+    "id not a key chunk": (lambda r: _robot(r, "5").update(id="5/x"), "robots[4].id"),
     "duplicate id": (lambda r: r["robots"].append(copy.deepcopy(_robot(r, "5"))), "robots"),
     "unknown leader": (lambda r: _robot(r, "3").update(leader="9"), "robots"),
     "setpoint ahead": (lambda r: _robot(r, "2").update(setpoint=[5.0, 0.0]), "robots.2.setpoint"),

@@ -43,6 +43,8 @@ class World:
         self._cmds: dict[int, dict[str, np.ndarray]] = {}
         self._applied_steps: set[int] = set()
         self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # steps integrated without their cmd
+        self.step_latency_s: list[float] = []  # lockstep: poses of step k out -> last cmd(k) in
+        self.loop_s: float | None = None
 
     # ------------------------------------------------------------ bus
     def _publishers(self):
@@ -131,9 +133,10 @@ class World:
         start = time.monotonic()
         for k in range(K):
             self._publish_poses(k, poses, applied)
-            self._clock(k, "step")
             if self.mode == "lockstep":
+                sent = time.perf_counter()
                 inputs = self._wait_lockstep(k)
+                self.step_latency_s.append(time.perf_counter() - sent)
             else:
                 inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf)
             held = inputs
@@ -143,8 +146,14 @@ class World:
             poses = step_poses(poses, inputs, dt)
         self._publish_poses(K, poses, applied)
         self._finish_counts(K)
+        self.loop_s = time.monotonic() - start
         self._clock(K, "done")
         return poses
+
+    def timing(self) -> dict:
+        """Per-run timing: steps, loop wall time, and per-step latency (lockstep) in ms."""
+        return {"mode": self.mode, "steps": len(self._applied_steps), "loop_s": self.loop_s,
+                "step_latency_ms": [round(s * 1e3, 4) for s in self.step_latency_s]}
 
     def _wait_lockstep(self, k: int) -> np.ndarray:
         deadline = time.monotonic() + self.timeout

@@ -3,7 +3,8 @@
 What it logs, one batch per step (each archetype carries every robot at once):
   map/robots/body      a circle per robot, coloured by its mode (as the paper draws robots)
   map/robots/heading   an arrow per robot (its heading), labelled with its id
-  map/trails           each robot's path so far
+  map/trails/<chunk>   each robot's path so far, in chunks of TRAIL_CHUNK steps (only the
+                       current chunk is re-logged each step)
   map/predicted        each robot's predicted path: its cmd u(k) then its plan, rolled out on the model
   map/edges            formation edges leader -> follower
   map/slots            each follower's desired slot
@@ -32,13 +33,13 @@ from protocol.bus import Inbox, Rejections
 from protocol.keys import Keys
 from protocol.messages import MessageError, decode
 from protocol.process import instance_id
-from world.model import rollout_poses
+from world.model import numeric_rollout
 
 MODE_COLOURS = {
     "script": (160, 160, 160), "feedback": (150, 90, 200), "mpc": (40, 110, 230), "terminal": (40, 170, 80),
     "relaxed": (240, 150, 30), "fallback": (220, 40, 40), "singular": (0, 0, 0), None: (200, 200, 200),
 }
-TRAIL_POINTS = 200  # per robot, subsampled from the whole path
+TRAIL_CHUNK = 25  # steps per trail entity
 CIRCLE = np.array([(math.cos(a), math.sin(a)) for a in np.linspace(0, 2 * math.pi, 25)])
 
 
@@ -74,7 +75,7 @@ class Recorder:
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)
         self.steps: dict[int, Step] = {}
-        self.trails = {rid: [] for rid in self.ids}
+        self.trail = []  # poses (N, 2) of the current trail chunk
         self.logged = -1  # last step logged
         self.finished: str | None = None
         self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
@@ -139,31 +140,35 @@ class Recorder:
         q = {rid: np.array(step.poses[rid]) for rid in self.ids}
         modes = [getattr(step.telemetry.get(rid), "mode", "script" if sc.robot(rid).leader is None else None) for rid in self.ids]
         colours = [MODE_COLOURS.get(m, MODE_COLOURS[None]) for m in modes]
-        centres = np.array([q[rid][:2] for rid in self.ids])
+        poses = np.array([q[rid] for rid in self.ids])
+        centres = poses[:, :2]
         radius = 3.0
-        rr.log("map/robots/body", rr.LineStrips2D([c + radius * CIRCLE for c in centres], colors=colours, radii=0.3))
-        headings = np.array([[math.cos(q[rid][2]), math.sin(q[rid][2])] for rid in self.ids]) * radius
+        rr.log("map/robots/body", rr.LineStrips2D(centres[:, None, :] + radius * CIRCLE[None], colors=colours, radii=0.3))
+        headings = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=1) * radius
         rr.log("map/robots/heading", rr.Arrows2D(origins=centres, vectors=headings, colors=colours, labels=list(self.ids), radii=0.4))
-        for rid in self.ids:
-            self.trails[rid].append(q[rid][:2])
-        rr.log("map/trails", rr.LineStrips2D([self._trail(rid) for rid in self.ids], radii=0.2, colors=[(120, 120, 120)]))
+        self._log_trail(k, centres)
         predicted = []
         for rid in self.ids:
             if rid in step.cmds and rid in step.plans:
                 inputs = np.vstack([np.array(step.cmds[rid]).reshape(1, 2), step.plans[rid]])
-                predicted.append(np.vstack([q[rid][:2], rollout_poses(q[rid], inputs, sc.dt)[:, :2]]))
+                path = numeric_rollout(sc.dt, len(inputs))(q[rid], inputs)
+                predicted.append(np.vstack([q[rid][:2], path[:, :2]]))
         if predicted:
-            rr.log("map/predicted", rr.LineStrips2D(predicted, radii=0.25, colors=[(250, 120, 200)]))
+            strips = np.array(predicted) if len({len(p) for p in predicted}) == 1 else predicted
+            rr.log("map/predicted", rr.LineStrips2D(strips, radii=0.25, colors=[(250, 120, 200)]))
         if self.followers:
             self._log_formation(q)
         self._log_series(step, q)
 
-    def _trail(self, rid: str) -> np.ndarray:
-        trail = self.trails[rid]
-        if len(trail) > TRAIL_POINTS:
-            index = np.unique(np.r_[np.linspace(0, len(trail) - 1, TRAIL_POINTS).astype(int), len(trail) - 1])
-            return np.array([trail[i] for i in index])
-        return np.array(trail)
+    def _log_trail(self, k: int, centres: np.ndarray) -> None:
+        """The path in chunks: map/trails/<c> holds steps c*TRAIL_CHUNK .. of every robot, starting
+        where the previous chunk ended; finished chunks stay as they were last logged."""
+        if k % TRAIL_CHUNK == 0 and self.trail:
+            self.trail = self.trail[-1:]
+        self.trail.append(centres)
+        if len(self.trail) > 1:
+            strips = np.stack(self.trail, axis=1)  # (N, points, 2)
+            rr.log(f"map/trails/{k // TRAIL_CHUNK:05d}", rr.LineStrips2D(strips, radii=0.2, colors=[(120, 120, 120)]))
 
     def _log_formation(self, q) -> None:
         edges, slots = [], []
@@ -223,7 +228,10 @@ class Recorder:
         rr.save(self.path, default_blueprint=blueprint())
         self._log_static()
         rr.log("events", rr.TextLog(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots"))
-        self.inbox.subscribe(self.session, self.keys.everything)
+        self.inbox.subscribe(self.session, self.keys.clock)
+        self.inbox.subscribe(self.session, self.keys.all_poses)
+        for family in ("cmd", "plan", "telemetry"):  # state repeats the world's poses: not needed here
+            self.inbox.subscribe(self.session, self.keys.all_robots(family))
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
         try:
             while self.finished is None:
