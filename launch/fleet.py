@@ -130,6 +130,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     keys = Keys(run_id)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
+    (run_dir / "run.json").write_text(json.dumps({"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode}) + "\n")
     common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
     supervisor = Supervisor(run_dir)
     print(f"run {run_id}: {len(scenario.robots)} robots, {mode}, router {endpoint}, run directory {run_dir}", file=sys.stderr)
@@ -174,7 +175,8 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         if mode == "realtime":
             summary["late_commands"] = dict(bus.clock.late)
             summary["missing_commands"] = dict(bus.clock.missing)
-        summary["rejected_messages"] = bus.rejected_by_robot
+        summary["rejected_messages"] = {**bus.rejected_by_robot, "world": dict(bus.clock.rejected),
+                                        "launcher": bus.rejections.nonzero()}
         summary["processes"] = supervisor.resources()
         for rid, marks in bus.cpu_s.items():
             if len(marks) == 2 and marks[1][0] > marks[0][0]:

@@ -60,14 +60,16 @@ class Pose(Message):
 @dataclass(frozen=True)
 class Clock(Message):
     """World -> all, on world/clock: "start" before step 0, then "done" (after the final poses)
-    or "abort" (with `detail`). late/missing: per-robot command counts (real-time mode). Progress
-    within a run is the poses' k. ("step" is reserved for a per-step clock.)"""
+    or "abort" (with `detail`). late/missing: per-robot command counts (real-time mode);
+    rejected: bad messages the world dropped, by reason. Progress within a run is the poses' k.
+    ("step" is reserved for a per-step clock.)"""
 
     TYPE: ClassVar[str] = "clock"
     phase: str
     steps: int
     late: dict[str, int]
     missing: dict[str, int]
+    rejected: dict[str, int]
     detail: str
 
 
@@ -214,7 +216,7 @@ _FIELDS = {
     "pose": {"robot": lambda v, n: _str(v, n, limit=64), "pose": lambda v, n: _vector(v, n, 3),
              "u_applied": _optional(lambda v, n: _vector(v, n, 2))},
     "clock": {"phase": lambda v, n: _str(v, n, CLOCK_PHASES), "steps": lambda v, n: _int(v, n),
-              "late": _counts, "missing": _counts, "detail": lambda v, n: _str(v, n, limit=1024)},
+              "late": _counts, "missing": _counts, "rejected": _counts, "detail": lambda v, n: _str(v, n, limit=1024)},
     "state": {"pose": lambda v, n: _vector(v, n, 3)},
     "plan": {},  # checked with its expected length below
     "cmd": {"u": lambda v, n: _vector(v, n, 2)},

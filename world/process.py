@@ -54,7 +54,8 @@ class World:
 
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
         message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
-                        steps=self.scenario.steps, late=self.late, missing=self.missing, detail=detail)
+                        steps=self.scenario.steps, late=self.late, missing=self.missing,
+                        rejected=self.rejections.nonzero(), detail=detail)
         self._clock_pub.put(encode(message))
 
     def _publish_poses(self, k: int, poses: np.ndarray, applied: np.ndarray | None) -> None:
