@@ -7,10 +7,19 @@ Per step k (the Algorithm's step, see agents/dualmode.py):
                                                plan u_hat_j(.; k+1) to j's followers (2d),
                                                telemetry (mode, J*, solve time, errors, ...)
 Only what arrives over Zenoh is used. Lockstep waits for every input of step k, so a run is
-deterministic. In real time the robot waits for its leader at most `wait` seconds after its
-own pose; then it uses the last plan it has, shifted to step k (its last input held as the
-tail: the leader's terminal input cannot be computed here), and the leader's state predicted
-from its last state along that plan; telemetry says so ("shifted", "predicted").
+deterministic.
+
+Real time: the robot waits for its leader at most `wait` seconds (wall) after its own pose.
+Then it uses the last plan it has, shifted to step k with its last input held as the tail
+(the leader's terminal input cannot be computed here), and the leader's state predicted from
+its last state along that plan: telemetry says leader_plan "shifted", leader_state
+"predicted". After H such steps in a row the last plan is used up: the robot is in degraded
+mode (leader_plan "lost"), following a virtual leader that dead-reckons on the last input it
+knew, until its leader's messages come back. Messages older than `max_age` (three control
+periods) when they are handled are rejected as "stale", never applied.
+
+The world's liveliness token is watched: when it vanishes (world killed, or the router gone)
+the robot stops commanding and exits with an error within a few milliseconds.
 """
 
 from __future__ import annotations
@@ -25,8 +34,8 @@ from agents.geometry import formation_errors
 from agents.plans import initial_plan
 from agents.types import Observation
 from launch.controllers import build_controller
-from launch.scenario import Scenario
-from protocol.bus import Inbox, Rejections
+from launch.scenario import LINK_FAMILIES, Scenario
+from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyPublisher, Inbox, Rejections
 from protocol.keys import WORLD, Keys
 from protocol.messages import Cmd, MessageError, Plan, State, Telemetry, decode, encode, now_ns
 from protocol.process import instance_id
@@ -38,11 +47,16 @@ class AgentAbort(RuntimeError):
 
 
 class Agent:
+    AHEAD = 10  # steps: messages stamped further in the future are not kept
+    WORLD_GRACE = 0.25  # s: the world's "done" may arrive just after its token vanishes
+
     def __init__(self, *, scenario: Scenario, robot_id: str, keys: Keys, session: zenoh.Session, log: logging.Logger,
-                 mode: str = "lockstep", wait: float | None = None, timeout: float = 60.0):
+                 mode: str = "lockstep", rtf: float = 1.0, timeout: float = 60.0):
         self.scenario, self.robot_id, self.keys, self.session, self.log = scenario, robot_id, keys, session, log
         self.mode, self.timeout = mode, timeout
-        self.wait = 0.5 * scenario.dt if wait is None else wait
+        period = scenario.dt / rtf
+        self.wait = 0.5 * period
+        self.max_age_ns = int(3 * period * 1e9)
         self.robot = scenario.robot(robot_id)
         self.leader = self.robot.leader
         self.controller = build_controller(scenario, robot_id)
@@ -54,22 +68,37 @@ class Agent:
         self.leader_states: dict[int, np.ndarray] = {}
         self.leader_plans: dict[int, np.ndarray] = {}  # by the first step a plan covers
         self.finished: str | None = None  # "done" or "abort: ..."
-        self._pose_seen_at: float | None = None
+        self.world_vanished_at: float | None = None
+        self.shifted_in_a_row = 0
         self.controller_cpu_s = 0.0
+        self.stalls = {s.step: s.seconds for s in scenario.faults.stalls if s.robot == robot_id}
+        self._pose_seen_at: float | None = None
 
     # ------------------------------------------------------------ bus
     def _declare(self):
         keys, rid = self.keys, self.robot_id
         self.inbox.subscribe(self.session, keys.pose(rid))
         self.inbox.subscribe(self.session, keys.clock)
+        self.inbox.watch_liveliness(self.session, keys.alive_role("world"))
         if self.leader:
             self.inbox.subscribe(self.session, keys.robot(self.leader, "state"))
             self.inbox.subscribe(self.session, keys.robot(self.leader, "plan"))
         block = zenoh.CongestionControl.BLOCK
-        self.pub = {f: self.session.declare_publisher(keys.robot(rid, f), congestion_control=block) for f in ("state", "plan", "cmd", "telemetry")}
+        faults = self.scenario.faults
+        rng = np.random.default_rng([faults.seed, *map(ord, rid)])
+        delay_line = DelayLine() if any(faults.link(f) and faults.link(f).delay for f in LINK_FAMILIES) else None
+        self.pub = {}
+        for family in ("state", "plan", "cmd", "telemetry"):
+            publisher = self.session.declare_publisher(keys.robot(rid, family), congestion_control=block)
+            link = faults.link(family)
+            self.pub[family] = publisher if link is None else FaultyPublisher(publisher, link, rng, delay_line)
 
     def _handle(self, item) -> None:
         key, payload, _ = item
+        if payload is APPEARED or payload is VANISHED:
+            if self.keys.parse_alive(key) is not None:
+                self.world_vanished_at = None if payload is APPEARED else time.monotonic()
+            return
         parsed = self.keys.parse(key)
         if parsed is None:
             return
@@ -83,21 +112,25 @@ class Agent:
                 if clock.phase in ("done", "abort"):
                     self.finished = clock.phase if clock.phase == "done" else f"abort: {clock.detail}"
             elif family == "pose" and subject == self.robot_id:
-                pose = decode(payload, expect="pose", subject=subject)
+                pose = self._fresh(decode(payload, expect="pose", subject=subject))
                 self._check_step(pose.k, pose.k >= self.k and pose.k not in self.poses)
                 self.poses[pose.k] = pose.pose
             elif family == "state" and subject == self.leader:
-                state = decode(payload, expect="state", subject=subject)
+                state = self._fresh(decode(payload, expect="state", subject=subject))
                 self._check_step(state.k, state.k >= self.k and state.k not in self.leader_states)
                 self.leader_states[state.k] = np.array(state.pose)
             elif family == "plan" and subject == self.leader:
-                plan = decode(payload, expect="plan", subject=subject, plan_length=self.leader_plan_length)
+                plan = self._fresh(decode(payload, expect="plan", subject=subject, plan_length=self.leader_plan_length))
                 self._check_step(plan.k, plan.k >= self.k and plan.k not in self.leader_plans)
                 self.leader_plans[plan.k] = np.array(plan.plan)
         except MessageError as error:
             self.rejections.add(error, key)
 
-    AHEAD = 10  # steps: messages stamped further in the future are not kept
+    def _fresh(self, message):
+        """Real time: reject a message that is older than max_age when it is handled."""
+        if self.mode == "realtime" and now_ns() - message.stamp_ns > self.max_age_ns:
+            raise MessageError("stale", f"step {message.k} message is {(now_ns() - message.stamp_ns) / 1e6:.0f} ms old")
+        return message
 
     def _check_step(self, k: int, ok: bool) -> None:
         if not ok or k > self.k + self.AHEAD:  # the past, a replay or a duplicate; or too far ahead
@@ -111,14 +144,10 @@ class Agent:
             return self._loop()
         finally:
             token.undeclare()
+            self.log.info("cpu %.3f s (controller %.3f s) over %d steps; rejected %s",
+                          time.process_time(), self.controller_cpu_s, self.k, self.rejections.nonzero())
 
     def _loop(self) -> str:
-        try:
-            return self._loop_inner()
-        finally:
-            self.log.info("cpu: total %.3f s, controller %.3f s, steps %d", time.process_time(), self.controller_cpu_s, self.k)
-
-    def _loop_inner(self) -> str:
         last_progress = time.monotonic()
         while True:
             item = self.inbox.get(0.05 if self.poses else 0.5)
@@ -127,6 +156,8 @@ class Agent:
                 item = self.inbox.get(0)
             if self.finished is not None:
                 return self.finished
+            if self.world_vanished_at is not None and time.monotonic() - self.world_vanished_at > self.WORLD_GRACE:
+                return "abort: the world's liveliness token vanished (world or router lost)"
             if self._try_step():
                 last_progress = time.monotonic()
             elif time.monotonic() - last_progress > self.timeout:
@@ -138,6 +169,7 @@ class Agent:
             if self.mode != "realtime" or not newer:
                 return False
             self.k = max(newer)  # real time: it fell behind, act on the newest pose
+            self._pose_seen_at = None
         if self.k >= self.scenario.steps:
             return False  # the world's final pose: nothing to decide
         k, q_j = self.k, np.array(self.poses[self.k])
@@ -147,6 +179,8 @@ class Agent:
         leader_pose, leader_plan, plan_source, state_source = self._leader_inputs(k)
         if self.leader and leader_pose is None:
             return False  # still waiting for the leader
+        if k in self.stalls:
+            time.sleep(self.stalls.pop(k))  # test double: a control loop that hangs inside a step
         started, cpu0 = time.perf_counter(), time.process_time()
         obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan)
         decision = self.controller.step(obs)
@@ -155,8 +189,8 @@ class Agent:
         self._publish(k, q_j, obs, decision, plan_source, state_source, step_ms)
         self.k += 1
         self._pose_seen_at = None
-        for store in (self.poses, self.leader_states, self.leader_plans):
-            for old in [s for s in store if s < self.k - 1]:
+        for store in (self.poses, self.leader_states, self.leader_plans):  # keep the newest of each: it may be all we get
+            for old in [s for s in store if s < self.k - 1 and s != max(store)]:
                 del store[old]
         return True
 
@@ -167,38 +201,45 @@ class Agent:
         plan = initial_plan(self.leader_plan_length) if k == 0 else self.leader_plans.get(k)
         state = self.leader_states.get(k)
         if plan is not None and state is not None:
+            self.shifted_in_a_row = 0
             return state, plan, "zeros" if k == 0 else "received", "received"
         overdue = self.mode == "realtime" and time.monotonic() - self._pose_seen_at > self.wait
         if not overdue:
             return None, None, "", ""
         plan_source, state_source = "received", "received"
         if plan is None:
-            plan, plan_source = self._shifted_plan(k), "shifted"
+            plan = self._shifted_plan(k)
+            self.shifted_in_a_row += 1
+            plan_source = "shifted" if self.shifted_in_a_row <= self.leader_plan_length else "lost"
+        else:
+            self.shifted_in_a_row = 0
         if state is None:
             state, state_source = self._predicted_state(k), "predicted"
         if plan is None or state is None:
             return None, None, "", ""
         return state, plan, plan_source, state_source
 
+    def _last(self, store: dict, k: int):
+        older = [s for s in store if s < k]
+        return (max(older), store[max(older)]) if older else (None, None)
+
     def _shifted_plan(self, k: int) -> np.ndarray | None:
-        older = [s for s in self.leader_plans if s < k]
-        if not older:
-            return initial_plan(self.leader_plan_length) if k <= 1 else None
-        start = max(older)
-        plan = self.leader_plans[start]
-        shift = min(k - start, len(plan) - 1)
+        """The last plan advanced to step k, its last input held; zeros before any plan."""
+        start, plan = self._last(self.leader_plans, k)
+        if plan is None:
+            return initial_plan(self.leader_plan_length)
+        shift = min(k - start, len(plan))
         return np.vstack([plan[shift:], np.repeat(plan[-1:], shift, axis=0)])
 
     def _predicted_state(self, k: int) -> np.ndarray | None:
-        older = [s for s in self.leader_states if s < k]
-        if not older:
+        """The leader's last state rolled forward to step k along the plan it had for that step."""
+        start, state = self._last(self.leader_states, k)
+        if state is None:
             return None
-        start = max(older)
-        plan = self.leader_plans.get(start)
-        if plan is None:
-            return None
-        steps = min(k - start, len(plan))
-        return rollout_poses(self.leader_states[start], plan[:steps], self.scenario.dt)[-1]
+        inputs = self.leader_plans[start] if start in self.leader_plans else self._shifted_plan(start)
+        steps = k - start
+        inputs = np.vstack([inputs, np.repeat(inputs[-1:], max(0, steps - len(inputs)), axis=0)])[:steps]
+        return rollout_poses(state, inputs, self.scenario.dt)[-1]
 
     def _publish(self, k, q_j, obs, decision, plan_source, state_source, step_ms) -> None:
         rid, t = self.robot_id, k * self.scenario.dt
@@ -212,6 +253,5 @@ class Agent:
             k=k, t=t, sender=rid, stamp_ns=now_ns(), mode=decision.mode, cost=decision.cost, solve_ms=decision.solve_ms,
             status=decision.status[:256], errors=errors, leader_plan=plan_source, leader_state=state_source,
             step_ms=step_ms, cpu_s=time.process_time(), rejected=self.rejections.nonzero(),
-
         )
         self.pub["telemetry"].put(encode(telemetry))

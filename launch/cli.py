@@ -9,7 +9,7 @@
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
 
 Exit codes: 0 success; 2 bad scenario or arguments (one line naming the field, nothing
-started); 1 a run or process failed; 130 interrupted (launcher).
+started); 1 a run or process failed; 130 / 143 stopped by SIGINT / SIGTERM.
 """
 
 from __future__ import annotations
@@ -110,9 +110,15 @@ def _in_process(args, scenario) -> int:
 
 def _piece(args, scenario) -> int:
     """One process of a distributed run: router, world, agent or recorder."""
+    import signal
+
     from protocol.process import Stop, die_with_parent, install_stop_handlers, process_logger
 
-    install_stop_handlers()
+    if args.command == "agent" and args.robot in scenario.faults.ignore_stop:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # test double: a process that ignores SIGINT and SIGTERM
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    else:
+        install_stop_handlers()
     die_with_parent()
     name = args.command if args.command != "agent" else f"agent-{args.robot}"
     log = process_logger(name)
@@ -131,7 +137,7 @@ def _piece(args, scenario) -> int:
                 from world.process import World, WorldAbort
 
                 world = World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf,
-                              expect=tuple(args.expect))
+                              expect=tuple(args.expect), wait_for_restarts=scenario.supervision.restart == "on-failure")
                 try:
                     world.run()
                 except WorldAbort as error:
@@ -150,12 +156,15 @@ def _piece(args, scenario) -> int:
                     return 2
                 try:
                     outcome = Agent(scenario=scenario, robot_id=args.robot, keys=keys, session=session, log=log, mode=args.mode,
-                                    wait=0.5 * scenario.dt / args.rtf).run()
+                                    rtf=args.rtf).run()
                 except AgentAbort as error:
                     log.error("%s", error)
                     return 1
-                log.info("%s", outcome)
-                return 0 if outcome == "done" else 1
+                if outcome == "done":
+                    log.info("done")
+                    return 0
+                log.error("%s: stopped commanding, exiting", outcome)
+                return 1
             from world.recorder import Recorder
 
             outcome = Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out)).run()
@@ -163,7 +172,7 @@ def _piece(args, scenario) -> int:
             return 0
     except Stop as stop:
         log.info("stopped by %s", stop)
-        return 0
+        return 128 + stop.signum
 
 
 def main(argv: list[str] | None = None) -> int:

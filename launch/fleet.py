@@ -5,7 +5,8 @@ robot, then the world (which waits for every robot's and the recorder's liveline
 before step 0). The launcher itself watches the bus (clock, poses, telemetry) for progress
 and for the summary. It waits for the world's "done", lets every child exit, stops the
 router, and exits 0 only if every child ended cleanly. On Ctrl-C (SIGINT or SIGTERM) it stops
-world and agents, then the recorder (which closes the recording), then the router.
+world and agents, then the recorder (which closes the recording), then the router; a child
+that does not stop within 1.5 s is killed. What happens when a child ends early: `Watch`.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Inbox, Rejections, client_session
 from protocol.keys import WORLD, Keys
 from protocol.messages import MessageError, decode
-from protocol.process import Stop, process_logger
+from protocol.process import Stop, install_stop_handlers, process_logger
 
 
 class BusRecord:
@@ -44,6 +45,7 @@ class BusRecord:
         self.solve_ms = [[None] * N for _ in range(K)]
         self.rejected_by_robot: dict[str, dict[str, int]] = {}
         self.cpu_s: dict[str, list[tuple[int, float]]] = {rid: [] for rid in self.ids}  # (k, cpu_s): first and last
+        self.leader_sources = {rid: ["missing"] * K for rid in self.ids}  # telemetry's leader_plan, per step
         self.clock = None  # last clock message
         self.progress = 0  # the latest step whose pose was seen
         self.started_at = self.finished_at = None
@@ -91,6 +93,7 @@ class BusRecord:
             self.costs[message.k][n] = message.cost
             self.solve_ms[message.k][n] = message.solve_ms
             self.rejected_by_robot[subject] = message.rejected
+            self.leader_sources[subject][message.k] = message.leader_plan
             marks = self.cpu_s[subject]
             if len(marks) < 2:
                 marks.append((message.k, message.cpu_s))
@@ -102,8 +105,9 @@ class BusRecord:
         return self.clock is not None and self.clock.phase in ("done", "abort")
 
     def complete(self) -> bool:
-        return bool(np.isfinite(self.poses).all() and np.isfinite(self.applied).all()
-                    and all("missing" not in row for row in self.modes))
+        """Every pose and every applied command of the run was seen (telemetry may have gaps,
+        while a robot was lost: `missing_telemetry` per robot counts them)."""
+        return bool(np.isfinite(self.poses).all() and np.isfinite(self.applied).all())
 
     def run_record(self) -> RunRecord:
         record = RunRecord(robot_ids=self.ids, poses=self.poses, inputs=self.applied)
@@ -122,6 +126,7 @@ def _run_id(scenario: Scenario) -> str:
 def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
               run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool) -> int:
     log = process_logger("launcher")
+    install_stop_handlers()  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
     run_id = _run_id(scenario)
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / run_id
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -134,61 +139,91 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
     supervisor = Supervisor(run_dir)
     print(f"run {run_id}: {len(scenario.robots)} robots, {mode}, router {endpoint}, run directory {run_dir}", file=sys.stderr)
-    interrupted = False
+    stopped: str | None = None  # the signal that stopped the launcher
     outcome = "incomplete"
     bus = BusRecord(scenario, keys, log)
+    watch = Watch(scenario, supervisor, bus, mode=mode, quiet=quiet)
     try:
         router = supervisor.start("router", ["router", "--listen", endpoint])
         if not wait_for_port(port, 20.0):
             raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
         recorder = supervisor.start("recorder", ["record", *common, "--out", str(record)])
-        agents = [supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode, "--rtf", str(rtf)]) for r in scenario.robots]
+        for r in scenario.robots:
+            supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode, "--rtf", str(rtf)])
         with client_session(endpoint) as session:
             bus.subscribe(session)
             world = supervisor.start("world", ["world", *common, "--mode", mode, "--rtf", str(rtf), "--expect", "recorder",
                                                "--timing", str(run_dir / "timing.json")])
-            outcome = _watch(bus, supervisor, world, quiet=quiet)
+            outcome = watch.run(world)
             if outcome == "done":
-                supervisor.wait(agents + [world], timeout=10.0)
+                supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder")], timeout=10.0)
                 supervisor.wait([recorder], timeout=30.0)
             bus.pump(0.2)
-    except (KeyboardInterrupt, Stop):
-        interrupted = True
-        print("\ninterrupted: stopping the fleet", file=sys.stderr)
+    except Stop as stop:
+        stopped = str(stop)
+        print(f"\nstopped by {stop}: stopping the fleet", file=sys.stderr)
     except RuntimeError as error:
         print(f"fleet run: {error}", file=sys.stderr)
     finally:
-        children = supervisor.children
-        others = [c for c in children if c.name not in ("router", "recorder")]
-        supervisor.stop(others)
-        supervisor.stop([c for c in children if c.name == "recorder"], grace=10.0)
-        supervisor.stop([c for c in children if c.name == "router"])
+        _teardown(supervisor)
     failures = supervisor.failed()
     for child in failures:
         print(f"{child.name} (pid {child.pid}) ended with {child.describe_exit()}; log: {child.log_path}", file=sys.stderr)
     summary = None
     if bus.clock is not None:
-        summary = build_summary(scenario, bus.run_record(), mode=mode)
-        summary["run"] = run_id
-        summary["complete"] = bus.complete()
-        summary["outcome"] = "interrupted" if interrupted else outcome
-        if mode == "realtime":
-            summary["late_commands"] = dict(bus.clock.late)
-            summary["missing_commands"] = dict(bus.clock.missing)
-        summary["rejected_messages"] = {**bus.rejected_by_robot, "world": dict(bus.clock.rejected),
-                                        "launcher": bus.rejections.nonzero()}
-        summary["processes"] = supervisor.resources()
-        for rid, marks in bus.cpu_s.items():
-            if len(marks) == 2 and marks[1][0] > marks[0][0]:
-                (k0, c0), (k1, c1) = marks
-                summary["robots"][rid]["cpu_ms_per_step"] = (c1 - c0) / (k1 - k0) * 1e3
+        summary = _summary(scenario, bus, supervisor, watch, mode=mode, run_id=run_id,
+                           outcome=f"stopped by {stopped}" if stopped else outcome)
         summary_path.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
         print(format_summary(summary))
         print(f"summary: {summary_path}\nrecording: {record}")
-    if interrupted:
-        return 130
+    if stopped:
+        return 130 if stopped == "SIGINT" else 143
     ok = outcome == "done" and not failures and summary is not None and summary["complete"]
     return 0 if ok else 1
+
+
+def _teardown(supervisor: Supervisor) -> None:
+    """World and agents first, then the recorder (it closes the recording), then the router."""
+    children = supervisor.children
+    supervisor.stop([c for c in children if c.name not in ("router", "recorder")])
+    supervisor.stop([c for c in children if c.name == "recorder"])
+    supervisor.stop([c for c in children if c.name == "router"])
+
+
+def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:
+    summary = build_summary(scenario, bus.run_record(), mode=mode)
+    summary["run"] = run_id
+    summary["complete"] = bus.complete()
+    summary["outcome"] = outcome
+    if mode == "realtime":
+        summary["late_commands"] = dict(bus.clock.late)
+        summary["missing_commands"] = dict(bus.clock.missing)
+    summary["lost_robots"] = dict(bus.clock.lost)
+    summary["restarts"] = dict(watch.restarts)
+    summary["rejected_messages"] = {**bus.rejected_by_robot, "world": dict(bus.clock.rejected), "launcher": bus.rejections.nonzero()}
+    summary["processes"] = supervisor.resources()
+    for rid, marks in bus.cpu_s.items():
+        robot = summary["robots"][rid]
+        if len(marks) == 2 and marks[1][0] > marks[0][0]:
+            (k0, c0), (k1, c1) = marks
+            robot["cpu_ms_per_step"] = (c1 - c0) / (k1 - k0) * 1e3
+        sources = bus.leader_sources[rid]
+        if scenario.robot(rid).leader is not None:
+            robot["leader_inputs"] = {s: sources.count(s) for s in sorted(set(sources))}
+            robot["leader_input_runs"] = _runs(sources)
+        robot["missing_telemetry"] = sum(1 for row in bus.modes if row[bus.ids.index(rid)] == "missing")
+    return summary
+
+
+def _runs(values: list[str]) -> list[list]:
+    """[[first step, last step, value], ...] of the runs of equal values."""
+    runs: list[list] = []
+    for k, value in enumerate(values):
+        if runs and runs[-1][2] == value and runs[-1][1] == k - 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k, value])
+    return runs
 
 
 def _json_default(value):
@@ -197,25 +232,75 @@ def _json_default(value):
     raise TypeError(type(value))
 
 
-def _watch(bus: BusRecord, supervisor: Supervisor, world, *, quiet: bool) -> str:
-    """Pump the bus until the world says done/abort or a child fails; show progress."""
-    K = bus.scenario.steps
-    last_print, last_k, last_t = 0.0, 0, time.monotonic()
-    while not bus.done:
-        bus.pump(0.1)
-        failed = supervisor.failed()
-        if failed:
-            return "failed: " + ", ".join(f"{c.name} {c.describe_exit()}" for c in failed)
-        if supervisor.poll(world) is not None and not bus.done:
-            bus.pump(0.5)
-            if not bus.done:
-                return f"failed: world {world.describe_exit()}"
+class Watch:
+    """Follows the run: progress, and what to do when a child ends before the world's "done".
+
+    - the world or the router ends: the run is over (failed);
+    - any process stopped by SIGINT/SIGTERM (exit 130/143) that the launcher did not stop: an
+      operator stopped a piece of the fleet, so the whole fleet stops;
+    - an agent dies otherwise (killed, crashed): it is restarted if the scenario says
+      restart = "on-failure" and fewer than max_restarts happened within `window` seconds;
+      otherwise the run goes on without it (the world holds it still in real time; in lockstep
+      the world stops the run);
+    - the recorder dies: reported; the run goes on (the recording is cut short).
+    """
+
+    def __init__(self, scenario: Scenario, supervisor: Supervisor, bus: BusRecord, *, mode: str, quiet: bool):
+        self.scenario, self.supervisor, self.bus, self.mode, self.quiet = scenario, supervisor, bus, mode, quiet
+        self.restarts: dict[str, int] = {}
+        self._restart_times: list[float] = []
+        self._handled: set[int] = set()
+
+    def run(self, world) -> str:
+        K = self.scenario.steps
+        last_print, last_k, last_t = 0.0, 0, time.monotonic()
+        while not self.bus.done:
+            self.bus.pump(0.05)
+            verdict = self._check_children(world)
+            if verdict is not None:
+                self.bus.pump(0.3)
+                if not self.bus.done:
+                    return verdict
+            now = time.monotonic()
+            if not self.quiet and self.bus.clock is not None and now - last_print > 0.25:
+                k = self.bus.progress
+                rate = (k - last_k) / (now - last_t) if now > last_t else 0.0
+                print(f"\r  step {k}/{K}  t = {k * self.scenario.dt:7.2f}  {rate:7.1f} steps/s", end="", file=sys.stderr, flush=True)
+                last_print, last_k, last_t = now, k, now
+        if not self.quiet:
+            print(file=sys.stderr)
+        return self.bus.clock.phase if self.bus.clock.phase == "done" else f"abort: {self.bus.clock.detail}"
+
+    def _check_children(self, world) -> str | None:
+        for child in list(self.supervisor.children):
+            code = self.supervisor.poll(child)
+            if code is None or child.pid in self._handled or child.replaced:
+                continue
+            self._handled.add(child.pid)
+            what = f"{child.name} (pid {child.pid}) {child.describe_exit()}"
+            print(f"\n{what}; log: {child.log_path}", file=sys.stderr)
+            if child is world or child.name == "router":
+                # the agents notice by themselves (the world's token vanishes): let them exit first
+                self.supervisor.wait([c for c in self.supervisor.children if c.name.startswith("agent-")], timeout=1.5)
+                return f"failed: {what}"
+            if code in (130, 143) and not child.stop_requested:
+                return f"stopped: {what}"
+            if child.name.startswith("agent-") and self._may_restart():
+                child.replaced = True
+                name = child.name.split(".")[0]
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                self.supervisor.start(f"{name}.{self.restarts[name]}", child.args)
+                print(f"restarted {name} ({self.restarts[name]} so far)", file=sys.stderr)
+        return None
+
+    def _may_restart(self) -> bool:
+        policy = self.scenario.supervision
+        if policy.restart != "on-failure":
+            return False
         now = time.monotonic()
-        if not quiet and bus.clock is not None and now - last_print > 0.25:
-            k = bus.progress
-            rate = (k - last_k) / (now - last_t) if now > last_t else 0.0
-            print(f"\r  step {k}/{K}  t = {k * bus.scenario.dt:7.2f}  {rate:7.1f} steps/s", end="", file=sys.stderr, flush=True)
-            last_print, last_k, last_t = now, k, now
-    if not quiet:
-        print(file=sys.stderr)
-    return bus.clock.phase if bus.clock.phase == "done" else f"abort: {bus.clock.detail}"
+        self._restart_times = [t for t in self._restart_times if now - t < policy.window]
+        if len(self._restart_times) >= policy.max_restarts:
+            print(f"restart limit reached ({policy.max_restarts} in {policy.window:.0f} s): not restarting", file=sys.stderr)
+            return False
+        self._restart_times.append(now)
+        return True

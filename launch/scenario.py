@@ -58,6 +58,46 @@ class RobotConfig:
     sbc: SBCParams | None
 
 
+LINK_FAMILIES = ("pose", "state", "plan", "cmd", "telemetry")
+RESTART_POLICIES = ("never", "on-failure")
+
+
+@dataclass(frozen=True)
+class Link:
+    """Fault injection on one key family: each message is dropped with probability `drop`,
+    else delivered `delay` seconds late (applied by the publisher, seeded)."""
+
+    drop: float = 0.0
+    delay: float = 0.0
+
+
+@dataclass(frozen=True)
+class Stall:
+    """A test double: robot `robot` sleeps `seconds` inside its step `step`."""
+
+    robot: str
+    step: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Faults:
+    seed: int = 0
+    links: tuple[tuple[str, Link], ...] = ()  # (family, Link)
+    stalls: tuple[Stall, ...] = ()
+    ignore_stop: tuple[str, ...] = ()  # test double: these robots' processes ignore SIGINT and SIGTERM
+
+    def link(self, family: str) -> Link | None:
+        return dict(self.links).get(family)
+
+
+@dataclass(frozen=True)
+class Supervision:
+    restart: str = "never"  # or "on-failure": relaunch an agent that dies
+    max_restarts: int = 3  # at most this many restarts ...
+    window: float = 60.0  # ... within this many seconds, then give up and report
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -66,6 +106,8 @@ class Scenario:
     duration: float
     robots: tuple[RobotConfig, ...]
     graph: FormationGraph
+    faults: Faults = Faults()
+    supervision: Supervision = Supervision()
 
     @property
     def steps(self) -> int:
@@ -311,7 +353,7 @@ def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
 
 def parse(raw: dict) -> Scenario:
     """Validate raw TOML tables into a Scenario."""
-    _check_keys(raw, ("scenario", "defaults", "robots"), "")
+    _check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision"), "")
     head = _table(_require(raw, "scenario", "scenario"), "scenario")
     _check_keys(head, ("name", "description", "dt", "duration"), "scenario")
     name = _string(_require(head, "name", "scenario.name"), "scenario.name")
@@ -338,13 +380,64 @@ def parse(raw: dict) -> Scenario:
     for root in graph.roots:
         if robot_by_id(robots, root).controller != "script":
             raise ScenarioError(f"robots.{root}.controller", f"the root robot {root!r} must be scripted, got {robot_by_id(robots, root).controller!r}")
-    scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph)
+    ids = {r.id for r in robots}
+    scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph,
+                        faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})))
     for r in robots:
         if r.leader is not None and r.mpc is not None:
             available = scenario.plan_length(r.leader)
             if r.mpc.horizon > available:
                 raise ScenarioError(f"robots.{r.id}.mpc.H", f"{r.mpc.horizon} exceeds the plan length {available} of its leader {r.leader!r}")
     return scenario
+
+
+def _faults(raw: Any, ids: set[str]) -> Faults:
+    table = _table(raw, "faults")
+    _check_keys(table, ("seed", "links", "stall", "ignore_stop"), "faults")
+    seed = _integer(table.get("seed", 0), "faults.seed")
+    links = []
+    for family, spec in _table(table.get("links", {}), "faults.links").items():
+        where = f"faults.links.{family}"
+        if family not in LINK_FAMILIES:
+            raise ScenarioError(where, f"unknown key family (expected one of: {', '.join(LINK_FAMILIES)})")
+        spec = _table(spec, where)
+        _check_keys(spec, ("drop", "delay"), where)
+        drop = _number(spec.get("drop", 0.0), f"{where}.drop")
+        delay = _number(spec.get("delay", 0.0), f"{where}.delay")
+        if not 0.0 <= drop <= 1.0:
+            raise ScenarioError(f"{where}.drop", f"must be a probability in [0, 1], got {drop}")
+        if delay < 0:
+            raise ScenarioError(f"{where}.delay", f"must be >= 0 seconds, got {delay}")
+        links.append((family, Link(drop=drop, delay=delay)))
+    stalls = []
+    stall_raw = table.get("stall", [])
+    if not isinstance(stall_raw, list):
+        raise ScenarioError("faults.stall", "must be a list of [robot, step, seconds]")
+    for i, item in enumerate(stall_raw):
+        where = f"faults.stall[{i}]"
+        if not isinstance(item, list) or len(item) != 3:
+            raise ScenarioError(where, "must be [robot, step, seconds]")
+        robot, step, seconds = item
+        if robot not in ids:
+            raise ScenarioError(where, f"unknown robot {robot!r}")
+        stalls.append(Stall(robot=robot, step=_integer(step, f"{where}[1]"), seconds=_positive(_number(seconds, f"{where}[2]"), f"{where}[2]")))
+    ignore = table.get("ignore_stop", [])
+    if not isinstance(ignore, list) or any(r not in ids for r in ignore):
+        raise ScenarioError("faults.ignore_stop", f"must be a list of robot ids, got {ignore!r}")
+    return Faults(seed=seed, links=tuple(links), stalls=tuple(stalls), ignore_stop=tuple(ignore))
+
+
+def _supervision(raw: Any) -> Supervision:
+    table = _table(raw, "supervision")
+    _check_keys(table, ("restart", "max_restarts", "window"), "supervision")
+    restart = _string(table.get("restart", "never"), "supervision.restart")
+    if restart not in RESTART_POLICIES:
+        raise ScenarioError("supervision.restart", f"must be one of {', '.join(RESTART_POLICIES)}, got {restart!r}")
+    max_restarts = _integer(table.get("max_restarts", 3), "supervision.max_restarts")
+    if max_restarts < 0:
+        raise ScenarioError("supervision.max_restarts", f"must be >= 0, got {max_restarts}")
+    window = _positive(_number(table.get("window", 60.0), "supervision.window"), "supervision.window")
+    return Supervision(restart=restart, max_restarts=max_restarts, window=window)
 
 
 def robot_by_id(robots, rid: str) -> RobotConfig:

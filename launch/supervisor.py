@@ -39,9 +39,20 @@ class Child:
     name: str
     process: subprocess.Popen
     log_path: Path
+    args: list[str] = field(default_factory=list)
     cpu_s: float | None = None  # user + system, known once reaped
     maxrss_mb: float | None = None
-    killed: bool = field(default=False)  # SIGKILLed after the grace period
+    killed: bool = False  # SIGKILLed after the grace period
+    stop_requested: bool = False  # the supervisor asked it to stop
+    replaced: bool = False  # restarted: a new instance took its place
+
+    @property
+    def failed(self) -> bool:
+        """Ended badly: a non-zero exit that the supervisor did not ask for, or ignoring a stop."""
+        code = self.returncode
+        if code is None or code == 0 or self.replaced:
+            return False
+        return self.killed or not (self.stop_requested and code in (130, 143))
 
     @property
     def pid(self) -> int:
@@ -73,7 +84,7 @@ class Supervisor:
                 [sys.executable, "-m", "launch.cli", *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 env=env, start_new_session=True,  # our own signals only: the launcher decides the order
             )
-        child = Child(name, process, log_path)
+        child = Child(name, process, log_path, args=list(args))
         self.children.append(child)
         (self.run_dir / "pids.json").write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
         return child
@@ -102,12 +113,15 @@ class Supervisor:
         return True
 
     def failed(self) -> list[Child]:
-        return [c for c in self.children if self.poll(c) not in (None, 0)]
+        for child in self.children:
+            self.poll(child)
+        return [c for c in self.children if c.failed]
 
-    def stop(self, children: list[Child], *, grace: float = 3.0) -> None:
+    def stop(self, children: list[Child], *, grace: float = 1.5) -> None:
         """SIGINT each running child, wait up to `grace` seconds, then SIGKILL the rest."""
         for child in children:
             if self.poll(child) is None:
+                child.stop_requested = True
                 try:
                     os.kill(child.pid, signal.SIGINT)
                 except ProcessLookupError:
@@ -121,4 +135,5 @@ class Supervisor:
 
     def resources(self) -> dict[str, dict]:
         return {c.name: {"pid": c.pid, "exit": c.describe_exit(), "cpu_s": c.cpu_s, "maxrss_mb": c.maxrss_mb,
-                         "killed_after_grace": c.killed} for c in self.children}
+                         "killed_after_grace": c.killed, "restarted": c.replaced,
+                         "stopped_by_launcher": c.stop_requested, "failed": c.failed} for c in self.children}

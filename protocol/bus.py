@@ -9,9 +9,11 @@ Traps this module avoids (measured on these machines, see README "Architecture")
 
 from __future__ import annotations
 
+import heapq
 import json
 import logging
 import queue
+import threading
 import time
 
 import zenoh
@@ -58,6 +60,10 @@ class Rejections:
         return {r: n for r, n in self.counts.items() if n}
 
 
+APPEARED = object()  # Inbox payloads of liveliness events
+VANISHED = object()
+
+
 class Inbox:
     """Every subscription of a process feeds one queue; the main loop reads it."""
 
@@ -69,6 +75,15 @@ class Inbox:
     def subscribe(self, session: zenoh.Session, key: str) -> None:
         self._subscribers.append(session.declare_subscriber(key, self._callback))
 
+    def watch_liveliness(self, session: zenoh.Session, key: str) -> None:
+        """Liveliness tokens under `key`: items (token key, APPEARED or VANISHED, time ns);
+        tokens already present are reported too."""
+        def callback(sample: zenoh.Sample) -> None:
+            marker = APPEARED if sample.kind == zenoh.SampleKind.PUT else VANISHED
+            self._queue.put((str(sample.key_expr), marker, time.time_ns()))
+
+        self._subscribers.append(session.liveliness().declare_subscriber(key, callback, history=True))
+
     def _callback(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         if len(sample.payload) > MAX_PAYLOAD:
@@ -77,8 +92,55 @@ class Inbox:
         self._queue.put((key, sample.payload.to_bytes(), time.time_ns()))
 
     def get(self, timeout: float | None):
-        """(key, payload or None if oversized, receive time ns), or None after `timeout` seconds."""
+        """(key, payload bytes, None if oversized, or a liveliness marker; receive time ns),
+        or None after `timeout` seconds."""
         try:
             return self._queue.get(timeout=timeout)
         except queue.Empty:
             return None
+
+
+class DelayLine:
+    """Sends callables at a later time from one thread (link delay injection)."""
+
+    def __init__(self):
+        self._heap: list = []
+        self._lock = threading.Condition()
+        self._count = 0
+        self.failed = 0  # sends that raised (the session closing, say)
+        threading.Thread(target=self._run, name="delay-line", daemon=True).start()
+
+    def later(self, delay: float, send) -> None:
+        with self._lock:
+            self._count += 1
+            heapq.heappush(self._heap, (time.monotonic() + delay, self._count, send))
+            self._lock.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                while not self._heap or self._heap[0][0] > time.monotonic():
+                    self._lock.wait(None if not self._heap else max(0.0, self._heap[0][0] - time.monotonic()))
+                _, _, send = heapq.heappop(self._heap)
+            try:
+                send()
+            except Exception:  # zenoh raises its own error types; a delayed message is best effort
+                self.failed += 1
+
+
+class FaultyPublisher:
+    """A publisher with injected faults (scenario [faults.links.<family>]): drops each put with
+    probability `drop`, else delivers it `delay` seconds late. Counts what it dropped."""
+
+    def __init__(self, publisher, link, rng, delay_line: DelayLine | None):
+        self._publisher, self._link, self._rng, self._delay_line = publisher, link, rng, delay_line
+        self.dropped = 0
+
+    def put(self, payload: bytes) -> None:
+        if self._link.drop and self._rng.random() < self._link.drop:
+            self.dropped += 1
+            return
+        if self._link.delay and self._delay_line is not None:
+            self._delay_line.later(self._link.delay, lambda: self._publisher.put(payload))
+            return
+        self._publisher.put(payload)

@@ -9,7 +9,8 @@ one process.
 exact field set, field types, finiteness, shapes and the sender against the key. Any
 failure raises `MessageError` with one of `REASONS`, so callers can count rejections by
 reason; nothing that fails reaches a controller. ("step", a well-formed message for a step its receiver is not at: from
-the past, a replay, or the future, is raised by the receivers, which know the current step.)
+the past, a replay, or the future; and "stale", a message too old when it is handled in real
+time, are raised by the receivers, which know the current step and the clock.)
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import msgpack
 SCHEMA_VERSION = 1
 MAX_PAYLOAD = 64 * 1024  # bytes; the largest real message (telemetry) is well under 1 KiB
 MAX_STEP = 10**9
-REASONS = ("size", "msgpack", "structure", "schema", "type", "fields", "value", "finite", "shape", "sender", "step")
+REASONS = ("size", "msgpack", "structure", "schema", "type", "fields", "value", "finite", "shape", "sender", "step", "stale")
 MODES = ("script", "feedback", "mpc", "terminal", "relaxed", "fallback", "singular")
 CLOCK_PHASES = ("start", "step", "done", "abort")
 ERROR_KEYS = ("dx", "dy", "dtheta", "l", "eta")
@@ -61,7 +62,8 @@ class Pose(Message):
 class Clock(Message):
     """World -> all, on world/clock: "start" before step 0, then "done" (after the final poses)
     or "abort" (with `detail`). late/missing: per-robot command counts (real-time mode);
-    rejected: bad messages the world dropped, by reason. Progress within a run is the poses' k.
+    rejected: bad messages the world dropped, by reason; lost: robots whose liveliness token
+    vanished, with the step at which the world noticed (the last loss of each). Progress within a run is the poses' k.
     ("step" is reserved for a per-step clock.)"""
 
     TYPE: ClassVar[str] = "clock"
@@ -70,6 +72,7 @@ class Clock(Message):
     late: dict[str, int]
     missing: dict[str, int]
     rejected: dict[str, int]
+    lost: dict[str, int]
     detail: str
 
 
@@ -103,7 +106,7 @@ class Cmd(Message):
 class Telemetry(Message):
     """What robot j did at step k. Robot j -> observers, on robot/<j>/telemetry.
     leader_plan: "received", "zeros" (k = 0), "shifted" (stale or missing, last one shifted),
-    "none" (root). leader_state: "received", "predicted", "none". step_ms: the controller's wall
+    "lost" (shifted for more than H steps: degraded mode), "none" (root). leader_state: "received", "predicted", "none". step_ms: the controller's wall
     time this step; cpu_s: the process's CPU time so far; rejected: bad messages this robot has
     dropped so far, by reason."""
 
@@ -216,13 +219,13 @@ _FIELDS = {
     "pose": {"robot": lambda v, n: _str(v, n, limit=64), "pose": lambda v, n: _vector(v, n, 3),
              "u_applied": _optional(lambda v, n: _vector(v, n, 2))},
     "clock": {"phase": lambda v, n: _str(v, n, CLOCK_PHASES), "steps": lambda v, n: _int(v, n),
-              "late": _counts, "missing": _counts, "rejected": _counts, "detail": lambda v, n: _str(v, n, limit=1024)},
+              "late": _counts, "missing": _counts, "rejected": _counts, "lost": _counts, "detail": lambda v, n: _str(v, n, limit=1024)},
     "state": {"pose": lambda v, n: _vector(v, n, 3)},
     "plan": {},  # checked with its expected length below
     "cmd": {"u": lambda v, n: _vector(v, n, 2)},
     "telemetry": {"mode": lambda v, n: _str(v, n, MODES), "cost": _optional(_float), "solve_ms": _optional(_float),
                   "status": lambda v, n: _str(v, n, limit=256), "errors": _optional(_errors),
-                  "leader_plan": lambda v, n: _str(v, n, ("received", "zeros", "shifted", "none")),
+                  "leader_plan": lambda v, n: _str(v, n, ("received", "zeros", "shifted", "lost", "none")),
                   "leader_state": lambda v, n: _str(v, n, ("received", "predicted", "none")),
                   "step_ms": _float, "cpu_s": _float, "rejected": _counts},
 }

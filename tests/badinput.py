@@ -16,7 +16,7 @@ def template(family: str, subject: str, k: int, horizon: int):
     common = {"k": k, "t": 0.2 * k, "stamp_ns": 1}
     message = {
         "pose": lambda: Pose(**common, sender="world", robot=subject, pose=(0.0, 0.0, 0.0), u_applied=None),
-        "clock": lambda: Clock(**common, sender="world", phase="start", steps=1, late={}, missing={}, rejected={}, detail=""),
+        "clock": lambda: Clock(**common, sender="world", phase="start", steps=1, late={}, missing={}, rejected={}, lost={}, detail=""),
         "state": lambda: State(**common, sender=subject, pose=(0.0, 0.0, 0.0)),
         "plan": lambda: Plan(**common, sender=subject, plan=((30.0, 0.0),) * horizon),
         "cmd": lambda: Cmd(**common, sender=subject, u=(30.0, 0.0)),

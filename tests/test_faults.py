@@ -73,7 +73,8 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
     assert launcher.returncode == 0, err[-3000:]
     assert flood_done_while_running, "the run ended before the flood did"
     summary = summary_of(tmp_path)
-    assert summary["complete"] and all(p["exit"] == "exit code 0" for p in summary["processes"].values())
+    assert summary["complete"] and not any(p["failed"] for p in summary["processes"].values())
+    assert all(p["exit"] == "exit code 0" for name, p in summary["processes"].items() if name != "router")
     _, _, reference = reference_run("paper-c-chain5", ("scenario.duration=120.0",))
     for rid, robot in reference["robots"].items():
         assert summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid  # nothing bad reached a controller

@@ -101,8 +101,8 @@ def test_ctrl_c_stops_everything_and_keeps_the_recording(tmp_path):
         if launcher.poll() is None:
             launcher.kill()
         assert_none_left(tmp_path)
-    assert launcher.returncode == 130, err[-2000:]
+    assert launcher.returncode == 130, err[-2000:]  # stopped by SIGINT
     assert verify_recording(tmp_path / "run.rrd").returncode == 0
     frame = read_recording(tmp_path / "run.rrd", free_port())
     assert len(frame["/map/robots/heading:Arrows2D:origins"].dropna()) > 5
-    assert summary_of(tmp_path)["outcome"] == "interrupted"
+    assert summary_of(tmp_path)["outcome"] == "stopped by SIGINT"

@@ -15,7 +15,7 @@ from protocol.messages import (
 ERRORS = {"dx": 0.1, "dy": -0.2, "dtheta": 0.01, "l": 0.3, "eta": -0.02}
 SAMPLES = {
     "pose": (Pose(k=3, t=0.6, sender="world", stamp_ns=now_ns(), robot="2", pose=(1.0, -2.5, 0.3), u_applied=(30.0, 0.1)), "2"),
-    "clock": (Clock(k=0, t=0.0, sender="world", stamp_ns=now_ns(), phase="start", steps=300, late={}, missing={}, rejected={}, detail=""), "world"),
+    "clock": (Clock(k=0, t=0.0, sender="world", stamp_ns=now_ns(), phase="start", steps=300, late={}, missing={}, rejected={}, lost={}, detail=""), "world"),
     "state": (State(k=3, t=0.6, sender="2", stamp_ns=now_ns(), pose=(1.0, -2.5, 0.3)), "2"),
     "plan": (Plan(k=4, t=0.6, sender="2", stamp_ns=now_ns(), plan=tuple((30.0 + m, 0.1) for m in range(6))), "2"),
     "cmd": (Cmd(k=3, t=0.6, sender="2", stamp_ns=now_ns(), u=(30.0, -0.3)), "2"),

@@ -7,6 +7,12 @@ one dt, repeat. Deterministic: a lockstep run reproduces the in-process referenc
 Real time: step k is integrated at wall time t0 + (k+1) dt / rtf with the latest command of
 each robot (zero-order hold; 0 before a robot's first command). A cmd(k) that arrives after
 its step was integrated counts as late; one that never arrives counts as missing.
+
+Robot loss: the world watches every robot's liveliness token (keyed by instance, so a second
+process cannot mask a dead one). When a robot's last token vanishes it is lost: in real time
+its body is held still (v = w = 0) and the run goes on for everyone else; a new instance of it
+(a restart) takes over from the current pose. In lockstep a lost robot stops the run (abort),
+unless the scenario restarts failed agents; then the world waits for the new instance.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import numpy as np
 import zenoh
 
 from launch.scenario import Scenario
-from protocol.bus import Inbox, Rejections
+from protocol.bus import APPEARED, VANISHED, Inbox, Rejections
 from protocol.keys import WORLD, Keys
 from protocol.messages import Clock, Cmd, MessageError, Pose, decode, encode, now_ns
 from protocol.process import instance_id
@@ -31,9 +37,11 @@ class WorldAbort(RuntimeError):
 
 class World:
     def __init__(self, *, scenario: Scenario, keys: Keys, session: zenoh.Session, log: logging.Logger,
-                 mode: str = "lockstep", rtf: float = 1.0, expect: tuple[str, ...] = (), timeout: float = 60.0):
+                 mode: str = "lockstep", rtf: float = 1.0, expect: tuple[str, ...] = (), timeout: float = 60.0,
+                 wait_for_restarts: bool = False):
         self.scenario, self.keys, self.session, self.log = scenario, keys, session, log
         self.mode, self.rtf, self.timeout = mode, rtf, timeout
+        self.wait_for_restarts = wait_for_restarts  # lockstep: wait for a lost robot to be restarted
         self.ids = tuple(r.id for r in scenario.robots)
         self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
         self.rejections = Rejections(log)
@@ -44,6 +52,10 @@ class World:
         self._applied_steps: set[int] = set()
         self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # steps integrated without their cmd
         self.step_latency_s: list[float] = []  # lockstep: poses of step k out -> last cmd(k) in
+        self.instances: dict[tuple[str, str], set[str]] = {}  # (role, id) -> live instance ids
+        self.lost: dict[str, int] = {}  # robot -> step at which its last token vanished
+        self.lost_ns: dict[str, int] = {}
+        self.k = 0
         self.loop_s: float | None = None
 
     # ------------------------------------------------------------ bus
@@ -55,7 +67,7 @@ class World:
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
         message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
                         steps=self.scenario.steps, late=self.late, missing=self.missing,
-                        rejected=self.rejections.nonzero(), detail=detail)
+                        rejected=self.rejections.nonzero(), lost=self.lost, detail=detail)
         self._clock_pub.put(encode(message))
 
     def _publish_poses(self, k: int, poses: np.ndarray, applied: np.ndarray | None) -> None:
@@ -73,7 +85,10 @@ class World:
             item = self.inbox.get(0)
 
     def _handle(self, item, current: int) -> None:
-        key, payload, _ = item
+        key, payload, received_ns = item
+        if payload is APPEARED or payload is VANISHED:
+            self._liveliness(key, payload is APPEARED, received_ns)
+            return
         parsed = self.keys.parse(key)
         if parsed is None or parsed[0] != "cmd" or parsed[1] not in self.ids:
             return
@@ -98,24 +113,39 @@ class World:
             return
         self._cmds[cmd.k][robot] = np.array(cmd.u)
 
+    def _liveliness(self, key: str, appeared: bool, received_ns: int) -> None:
+        parsed = self.keys.parse_alive(key)
+        if parsed is None:
+            return
+        role, ident, instance = parsed
+        live = self.instances.setdefault((role, ident), set())
+        if appeared:
+            if role == "robot" and not live and ident in self.lost:
+                self.log.warning("robot %s is back (instance %s) at step %d", ident, instance, self.k)
+            live.add(instance)
+        else:
+            live.discard(instance)
+            if role == "robot" and not live and ident in self.ids:
+                self.lost[ident], self.lost_ns[ident] = self.k, received_ns
+                self.log.error("robot %s lost at step %d: its liveliness token vanished", ident, self.k)
+
+    def alive(self, rid: str) -> bool:
+        return bool(self.instances.get(("robot", rid)))
+
     # ------------------------------------------------------------ run
     def wait_for_participants(self) -> None:
-        wanted = {("robot", rid) for rid in self.ids} | {(role, role) for role in self.expect}
-        seen: set[tuple[str, str]] = set()
+        wanted = [("robot", rid) for rid in self.ids] + [(role, role) for role in self.expect]
         deadline = time.monotonic() + self.timeout
-        while not wanted <= seen:
-            for reply in self.session.liveliness().get(self.keys.prefix + "/alive/**", timeout=1.0):
-                if reply.ok is not None:
-                    parsed = self.keys.parse_alive(str(reply.ok.key_expr))
-                    if parsed:
-                        seen.add((parsed[0], parsed[1]))
+        while not all(self.instances.get(w) for w in wanted):
             if time.monotonic() > deadline:
-                raise WorldAbort(f"participants missing after {self.timeout:.0f} s: {sorted(wanted - seen)}")
-            if not wanted <= seen:
-                time.sleep(0.05)
+                missing = [w for w in wanted if not self.instances.get(w)]
+                raise WorldAbort(f"participants missing after {self.timeout:.0f} s: {missing}")
+            self._drain(0.1, 0)
+        self.lost.clear()
         self.log.info("all %d robots%s are up", len(self.ids), " and " + ", ".join(self.expect) if self.expect else "")
 
     def run(self) -> np.ndarray:
+        self.inbox.watch_liveliness(self.session, self.keys.prefix + "/alive/**")
         self.inbox.subscribe(self.session, self.keys.all_robots("cmd"))
         self._publishers()
         token = self.session.liveliness().declare_token(self.keys.alive("world", WORLD, instance_id()))
@@ -133,6 +163,7 @@ class World:
         self._clock(0, "start")
         start = time.monotonic()
         for k in range(K):
+            self.k = k
             self._publish_poses(k, poses, applied)
             if self.mode == "lockstep":
                 sent = time.perf_counter()
@@ -154,11 +185,17 @@ class World:
     def timing(self) -> dict:
         """Per-run timing: steps, loop wall time, and per-step latency (lockstep) in ms."""
         return {"mode": self.mode, "steps": len(self._applied_steps), "loop_s": self.loop_s,
-                "step_latency_ms": [round(s * 1e3, 4) for s in self.step_latency_s]}
+                "step_latency_ms": [round(s * 1e3, 4) for s in self.step_latency_s],
+                "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()}}
 
     def _wait_lockstep(self, k: int) -> np.ndarray:
         deadline = time.monotonic() + self.timeout
         while len(self._cmds.get(k, {})) < len(self.ids):
+            dead = [rid for rid in self.ids if not self.alive(rid) and rid not in self._cmds.get(k, {})]
+            if dead and not self.wait_for_restarts:
+                detail = f"robots {dead} lost at step {k}: lockstep cannot go on without them"
+                self._clock(k, "abort", detail)
+                raise WorldAbort(detail)
             if time.monotonic() > deadline:
                 missing = sorted(set(self.ids) - set(self._cmds.get(k, {})))
                 self._clock(k, "abort", f"no cmd for step {k} from {missing} within {self.timeout:.0f} s")
@@ -174,6 +211,8 @@ class World:
         for n, rid in enumerate(self.ids):
             if rid in got:
                 inputs[n] = got[rid]
+            elif not self.alive(rid):
+                inputs[n] = 0.0  # a lost robot is held still until an instance of it is back
             else:
                 self.missing[rid] += 1  # becomes `late` if it still arrives
                 self._overdue[rid].add(k)
