@@ -55,6 +55,8 @@ class Agent:
         self.scenario, self.robot_id, self.keys, self.session, self.log = scenario, robot_id, keys, session, log
         self.mode, self.timeout = mode, timeout
         period = scenario.dt / rtf
+        self.period_ns = int(period * 1e9)
+        self._pose_ref: tuple[int, int] | None = None  # (k, stamp_ns) of the last pose accepted in real time
         self.wait = 0.5 * period
         self.max_age_ns = int(3 * period * 1e9)
         self.robot = scenario.robot(robot_id)
@@ -113,7 +115,7 @@ class Agent:
                     self.finished = clock.phase if clock.phase == "done" else f"abort: {clock.detail}"
             elif family == "pose" and subject == self.robot_id:
                 pose = self._fresh(decode(payload, expect="pose", subject=subject))
-                self._check_step(pose.k, pose.k >= self.k and pose.k not in self.poses)
+                self._check_pose_step(pose)
                 self.poses[pose.k] = pose.pose
             elif family == "state" and subject == self.leader:
                 state = self._fresh(decode(payload, expect="state", subject=subject))
@@ -133,8 +135,24 @@ class Agent:
         return message
 
     def _check_step(self, k: int, ok: bool) -> None:
-        if not ok or k > self.k + self.AHEAD:  # the past, a replay or a duplicate; or too far ahead
+        """The past, a replay or a duplicate; or more than AHEAD steps beyond the newest pose."""
+        newest = max(self.k, max(self.poses, default=self.k))
+        if not ok or k > newest + self.AHEAD:
             raise MessageError("step", f"message for step {k} while robot {self.robot_id} is at step {self.k}")
+
+    def _check_pose_step(self, pose) -> None:
+        """Lockstep: the next steps only. Real time: any later step of the run (a robot that hung
+        or was restarted catches up), provided its stamp fits the world's pace since the last
+        pose accepted (a period per step, give or take two); a fresh robot takes the first
+        fresh pose as its reference."""
+        if self.mode == "lockstep" or pose.k < self.k or pose.k in self.poses or pose.k > self.scenario.steps:
+            self._check_step(pose.k, pose.k >= self.k and pose.k not in self.poses and pose.k <= self.scenario.steps)
+            return
+        if self._pose_ref is not None:
+            k0, stamp0 = self._pose_ref
+            if abs(pose.stamp_ns - stamp0 - (pose.k - k0) * self.period_ns) > 2 * self.period_ns:
+                raise MessageError("step", f"pose for step {pose.k} is out of time with the world's pace")
+        self._pose_ref = (pose.k, pose.stamp_ns)
 
     # ------------------------------------------------------------ run
     def run(self) -> str:

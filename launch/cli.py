@@ -137,7 +137,7 @@ def _piece(args, scenario) -> int:
                 from world.process import World, WorldAbort
 
                 world = World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf,
-                              expect=tuple(args.expect), wait_for_restarts=scenario.supervision.restart == "on-failure")
+                              expect=tuple(args.expect))
                 try:
                     world.run()
                 except WorldAbort as error:

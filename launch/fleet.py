@@ -135,7 +135,6 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     keys = Keys(run_id)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    (run_dir / "run.json").write_text(json.dumps({"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode}) + "\n")
     common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
     supervisor = Supervisor(run_dir)
     print(f"run {run_id}: {len(scenario.robots)} robots, {mode}, router {endpoint}, run directory {run_dir}", file=sys.stderr)
@@ -147,6 +146,8 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         router = supervisor.start("router", ["router", "--listen", endpoint])
         if not wait_for_port(port, 20.0):
             raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
+        run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode}
+        (run_dir / "run.json").write_text(json.dumps(run_info) + "\n")  # for observers: written once the router listens
         recorder = supervisor.start("recorder", ["record", *common, "--out", str(record)])
         for r in scenario.robots:
             supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode, "--rtf", str(rtf)])

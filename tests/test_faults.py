@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +15,9 @@ import zenoh
 
 from badinput import BIG, bad_payloads
 from conftest import reference_run, scenario_path
-from fleet_helpers import FLEET, assert_none_left, summary_of
+from fault_helpers import FleetUnderTest
+from fleet_helpers import FLEET, assert_none_left, read_recording, summary_of, verify_recording
+from launch.supervisor import free_port
 from protocol.bus import client_session
 from protocol.keys import Keys
 
@@ -90,3 +95,138 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
         assert sum(rejected[rid].values()) >= 2 * 1000  # its pose, its leader's state and plan
     for log in tmp_path.glob("*.log"):  # rate-limited: thousands rejected, a few lines logged
         assert len(log.read_text().splitlines()) < 100, log.name
+
+
+REALTIME = ("--mode", "realtime", "--set", "scenario.dt=0.1")
+
+
+def test_a_killed_follower_is_noticed_and_the_run_goes_on(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=12.0") as fleet:
+        fleet.wait_step(40)
+        killed_at = fleet.kill("agent-3")
+        rc, err = fleet.finish()
+    assert rc != 0 and "agent-3" in err and "SIGKILL" in err, err[-2000:]
+    summary = fleet.summary
+    assert summary["outcome"] == "done" and summary["complete"]
+    assert "3" in summary["lost_robots"]
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    noticed_ms = (timing["lost"]["3"]["noticed_ns"] - killed_at) / 1e6
+    assert 0 <= noticed_ms <= 500, noticed_ms
+    follower = summary["robots"]["4"]["leader_inputs"]
+    assert follower.get("shifted", 0) >= 1 and follower.get("lost", 0) >= 1, follower  # H shifted steps, then degraded
+    assert abs(summary["robots"]["2"]["final_error"]["dx"]) < 0.5  # everyone else carries on
+    assert summary["robots"]["3"]["missing_telemetry"] > 0
+    assert summary["processes"]["agent-3"]["exit"] == "killed by SIGKILL"
+
+
+def test_a_stalled_robot_is_caught_by_the_deadline_and_its_stale_messages_rejected(tmp_path):
+    stall = "faults.stall=[['2', 40, 2.0]]"
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=10.0", "--set", stall) as fleet:
+        rc, err = fleet.finish()
+    assert rc == 0, err[-2000:]
+    summary = fleet.summary
+    assert summary["lost_robots"] == {}  # it kept its liveliness token
+    runs = summary["robots"]["3"]["leader_input_runs"]
+    fallback = [r for r in runs if r[2] in ("shifted", "lost") and r[0] >= 40]
+    assert fallback, runs  # its follower fell back while it hung
+    assert runs[-1][2] == "received", runs  # and went back to normal once it resumed
+    assert summary["rejected_messages"]["2"].get("stale", 0) > 0  # what queued up meanwhile was not applied
+
+
+def test_a_restarted_agent_rejoins_and_its_follower_returns_to_normal(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=12.0",
+                        "--set", "supervision.restart='on-failure'") as fleet:
+        fleet.wait_step(40)
+        fleet.kill("agent-3")
+        rc, err = fleet.finish()
+    assert rc == 0, err[-2000:]
+    summary = fleet.summary
+    assert summary["restarts"] == {"agent-3": 1}
+    runs = summary["robots"]["4"]["leader_input_runs"]
+    assert any(r[2] in ("shifted", "lost") for r in runs) and runs[-1][2] == "received", runs
+    assert summary["robots"]["3"]["final_error"] is not None
+
+
+@pytest.mark.parametrize("victim", ["world", "router"])
+def test_losing_the_world_or_the_router_stops_every_agent(tmp_path, victim):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0") as fleet:
+        fleet.wait_step(30)
+        killed_at = fleet.kill(victim)
+        rc, err = fleet.finish()
+    assert rc != 0 and victim in err
+    for log in tmp_path.glob("agent-*.log"):
+        lines = [l for l in log.read_text().splitlines() if "liveliness token vanished" in l]
+        assert lines, log.name
+        stamp = time.mktime(time.strptime(lines[0][:19], "%Y-%m-%d %H:%M:%S")) + int(lines[0][20:23]) / 1000
+        assert stamp - killed_at / 1e9 <= 1.0, (log.name, stamp - killed_at / 1e9)
+    summary = fleet.summary
+    for name, process in summary["processes"].items():
+        if name.startswith("agent-"):
+            assert process["exit"] == "exit code 1", (name, process)  # it stopped by itself, with an error
+    assert verify_recording(tmp_path / "run.rrd").returncode == 0  # the recorder was stopped, and closed its file
+
+
+def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=8.0") as fleet:
+        fleet.wait_step(40)
+        fleet.kill("recorder")
+        rc, err = fleet.finish()
+    assert rc != 0 and "recorder" in err
+    assert fleet.summary["outcome"] == "done"  # the run itself went on
+    broken = tmp_path / "run.rrd"
+    assert verify_recording(broken).returncode != 0
+    repaired = tmp_path / "repaired.rrd"
+    rerun = str(Path(sys.executable).parent / "rerun")
+    with open(repaired, "wb") as out:
+        assert subprocess.run([rerun, "rrd", "optimize", str(broken)], stdout=out, timeout=120).returncode == 0
+    assert verify_recording(repaired).returncode == 0
+    frame = read_recording(repaired, free_port())
+    steps = len(frame["/map/robots/heading:Arrows2D:origins"].dropna())
+    assert 30 <= steps <= 41, steps  # logged up to the kill, less what was not flushed
+
+
+@pytest.mark.parametrize("target", ["launcher", "agent-3", "world", "recorder"])
+def test_sigterm_or_sigint_to_any_process_stops_everything_within_2_s(tmp_path, target):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0") as fleet:
+        fleet.wait_step(20)
+        sig = signal.SIGTERM if target in ("launcher", "world") else signal.SIGINT
+        if target == "launcher":
+            fleet.launcher.send_signal(sig)
+        else:
+            fleet.kill(target, sig)
+        assert fleet.gone_within(2.0), target
+        rc, err = fleet.finish()
+    assert rc != 0
+    assert verify_recording(tmp_path / "run.rrd").returncode == 0
+
+
+def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_period(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0",
+                        "--set", "faults.ignore_stop=['3']") as fleet:
+        fleet.wait_step(20)
+        fleet.launcher.send_signal(signal.SIGTERM)
+        assert fleet.gone_within(3.0)
+        rc, err = fleet.finish()
+    assert rc == 143
+    processes = fleet.summary["processes"]
+    assert processes["agent-3"]["killed_after_grace"] and processes["agent-3"]["exit"] == "killed by SIGKILL"
+    assert not processes["agent-2"]["killed_after_grace"]
+    assert verify_recording(tmp_path / "run.rrd").returncode == 0
+
+
+def test_ten_percent_of_plans_dropped_in_real_time_still_converges(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--set", "scenario.duration=40.0",
+                        "--set", "faults.links.plan={drop=0.1}", "--set", "faults.seed=7") as fleet:
+        rc, err = fleet.finish(timeout=180)
+    assert rc == 0, err[-2000:]
+    summary = fleet.summary
+    scenario, _, _ = reference_run("paper-c-chain5")
+    for rid in ("2", "3", "4", "5"):
+        robot = summary["robots"][rid]
+        assert robot["first_terminal_step"] is not None, rid
+        err = robot["final_error"]
+        assert abs(err["dx"]) <= 0.5 and abs(err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
+        assert robot["input_bound_violations"] == 0
+    shifted = sum(summary["robots"][rid]["leader_inputs"].get("shifted", 0) for rid in ("2", "3", "4", "5"))
+    steps = 4 * scenario.steps
+    assert 0.05 * steps <= shifted <= 0.15 * steps, shifted  # ~10% of the plans: counted as fallbacks

@@ -11,8 +11,9 @@ its step was integrated counts as late; one that never arrives counts as missing
 Robot loss: the world watches every robot's liveliness token (keyed by instance, so a second
 process cannot mask a dead one). When a robot's last token vanishes it is lost: in real time
 its body is held still (v = w = 0) and the run goes on for everyone else; a new instance of it
-(a restart) takes over from the current pose. In lockstep a lost robot stops the run (abort),
-unless the scenario restarts failed agents; then the world waits for the new instance.
+(a restart) takes over from the current pose at the next step. In lockstep a lost robot stops
+the run (abort): a restarted robot could not get back the messages of the step it missed, and
+the run could not stay deterministic.
 """
 
 from __future__ import annotations
@@ -37,11 +38,9 @@ class WorldAbort(RuntimeError):
 
 class World:
     def __init__(self, *, scenario: Scenario, keys: Keys, session: zenoh.Session, log: logging.Logger,
-                 mode: str = "lockstep", rtf: float = 1.0, expect: tuple[str, ...] = (), timeout: float = 60.0,
-                 wait_for_restarts: bool = False):
+                 mode: str = "lockstep", rtf: float = 1.0, expect: tuple[str, ...] = (), timeout: float = 60.0):
         self.scenario, self.keys, self.session, self.log = scenario, keys, session, log
         self.mode, self.rtf, self.timeout = mode, rtf, timeout
-        self.wait_for_restarts = wait_for_restarts  # lockstep: wait for a lost robot to be restarted
         self.ids = tuple(r.id for r in scenario.robots)
         self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
         self.rejections = Rejections(log)
@@ -192,7 +191,7 @@ class World:
         deadline = time.monotonic() + self.timeout
         while len(self._cmds.get(k, {})) < len(self.ids):
             dead = [rid for rid in self.ids if not self.alive(rid) and rid not in self._cmds.get(k, {})]
-            if dead and not self.wait_for_restarts:
+            if dead:
                 detail = f"robots {dead} lost at step {k}: lockstep cannot go on without them"
                 self._clock(k, "abort", detail)
                 raise WorldAbort(detail)

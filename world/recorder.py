@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -246,11 +247,15 @@ class Recorder:
             self.close()
 
     def close(self) -> None:
-        """Log what has arrived and close the file (its footer makes `rerun rrd verify` pass)."""
-        item = self.inbox.get(0.05)
-        while item is not None:
-            self._handle(item)
-            item = self.inbox.get(0)
+        """Log what has arrived and close the file (its footer makes `rerun rrd verify` pass).
+        After "done", messages on other keys may still be on their way: wait (at most 1 s) for
+        the final poses of step K."""
+        K, deadline = self.scenario.steps, time.monotonic() + (1.0 if self.finished == "done" else 0.05)
+        while time.monotonic() < deadline and len(self.steps.get(K, Step()).poses) < len(self.ids):
+            item = self.inbox.get(0.02)
+            while item is not None:
+                self._handle(item)
+                item = self.inbox.get(0)
         self._flush_ready(final=True)
         if self.rejections.nonzero():
             rr.log("events", rr.TextLog(f"rejected messages: {self.rejections.nonzero()}", level="WARN"))
