@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from launch.scenario import ScenarioError, load
@@ -114,9 +115,12 @@ def _piece(args, scenario) -> int:
 
     from protocol.process import Stop, die_with_parent, install_stop_handlers, process_logger
 
+    recorder: list = []  # the Recorder, once made: its loop winds down on a stop flag
     if args.command == "agent" and args.robot in scenario.faults.ignore_stop:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # test double: a process that ignores SIGINT and SIGTERM
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    elif args.command == "record":  # rerun swallows exceptions raised inside its calls: use a flag
+        install_stop_handlers(on_stop=lambda signum: [setattr(r, "stop_signal", signum) for r in recorder])
     else:
         install_stop_handlers()
     die_with_parent()
@@ -160,6 +164,10 @@ def _piece(args, scenario) -> int:
                 except AgentAbort as error:
                     log.error("%s", error)
                     return 1
+                if args.robot in scenario.faults.ignore_stop:
+                    log.warning("%s; test double: hanging instead of exiting", outcome)
+                    while True:  # a process that will not stop: only SIGKILL ends it
+                        time.sleep(3600)
                 if outcome == "done":
                     log.info("done")
                     return 0
@@ -167,7 +175,8 @@ def _piece(args, scenario) -> int:
                 return 1
             from world.recorder import Recorder
 
-            outcome = Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out)).run()
+            recorder.append(Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out)))
+            outcome = recorder[0].run()
             log.info("recording %s closed (%s)", args.out, outcome)
             return 0
     except Stop as stop:

@@ -5,8 +5,8 @@ robot, then the world (which waits for every robot's and the recorder's liveline
 before step 0). The launcher itself watches the bus (clock, poses, telemetry) for progress
 and for the summary. It waits for the world's "done", lets every child exit, stops the
 router, and exits 0 only if every child ended cleanly. On Ctrl-C (SIGINT or SIGTERM) it stops
-world and agents, then the recorder (which closes the recording), then the router; a child
-that does not stop within 1.5 s is killed. What happens when a child ends early: `Watch`.
+world, agents and recorder (which closes the recording), then the router; a child that does
+not stop within 1.5 s is killed. What happens when a child ends early: `Watch`.
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ def _run_id(scenario: Scenario) -> str:
 def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
               run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool) -> int:
     log = process_logger("launcher")
-    install_stop_handlers()  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
+    install_stop_handlers(deadline=6.0)  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
     run_id = _run_id(scenario)
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / run_id
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -184,11 +184,11 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
 
 
 def _teardown(supervisor: Supervisor) -> None:
-    """World and agents first, then the recorder (it closes the recording), then the router."""
+    """Everyone but the router at once (the recorder closes its recording meanwhile; a child
+    that ignores the stop is killed after 1.5 s), then the router, which carried their traffic."""
     children = supervisor.children
-    supervisor.stop([c for c in children if c.name not in ("router", "recorder")])
-    supervisor.stop([c for c in children if c.name == "recorder"])
-    supervisor.stop([c for c in children if c.name == "router"])
+    supervisor.stop([c for c in children if c.name != "router"], grace=1.5)
+    supervisor.stop([c for c in children if c.name == "router"], grace=0.5)
 
 
 def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:

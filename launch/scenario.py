@@ -85,7 +85,7 @@ class Faults:
     seed: int = 0
     links: tuple[tuple[str, Link], ...] = ()  # (family, Link)
     stalls: tuple[Stall, ...] = ()
-    ignore_stop: tuple[str, ...] = ()  # test double: these robots' processes ignore SIGINT and SIGTERM
+    ignore_stop: tuple[str, ...] = ()  # test double: these robots' processes ignore SIGINT and SIGTERM and never exit
 
     def link(self, family: str) -> Link | None:
         return dict(self.links).get(family)

@@ -18,8 +18,26 @@ class Stop(Exception):
         self.signum = signum
 
 
-def install_stop_handlers() -> None:
+STOP_DEADLINE = 1.5  # s: after a stop signal a process is gone by then, whatever Zenoh's close does
+
+
+def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None:
+    """SIGINT/SIGTERM raise Stop in the main thread (so `with` blocks unwind and files close),
+    or, with `on_stop`, call on_stop(signum) and let the main loop wind down (for code that runs
+    inside libraries which swallow exceptions, such as rerun's logging). Either way a watchdog
+    ends the process `deadline` seconds later if unwinding hangs (closing a Zenoh session whose
+    router is gone can take long)."""
+    import threading
+
     def handler(signum, frame):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # one stop is enough: a second one must not
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # interrupt the unwinding (a recording closing)
+        watchdog = threading.Timer(deadline, os._exit, args=(128 + signum,))
+        watchdog.daemon = True
+        watchdog.start()
+        if on_stop is not None:
+            on_stop(signum)
+            return
         raise Stop(signum)
 
     signal.signal(signal.SIGINT, handler)

@@ -215,7 +215,8 @@ def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_period(tmp_path)
 
 
 def test_ten_percent_of_plans_dropped_in_real_time_still_converges(tmp_path):
-    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--set", "scenario.duration=40.0",
+    # the whole scenario (it ends on a long straight), at three times wall-clock speed
+    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--rtf", "3",
                         "--set", "faults.links.plan={drop=0.1}", "--set", "faults.seed=7") as fleet:
         rc, err = fleet.finish(timeout=180)
     assert rc == 0, err[-2000:]

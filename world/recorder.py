@@ -33,7 +33,7 @@ from launch.scenario import Scenario
 from protocol.bus import Inbox, Rejections
 from protocol.keys import Keys
 from protocol.messages import MessageError, decode
-from protocol.process import instance_id
+from protocol.process import Stop, instance_id
 from world.model import numeric_rollout
 
 MODE_COLOURS = {
@@ -80,6 +80,7 @@ class Recorder:
         self.logged = -1  # last step logged
         self.finished: str | None = None
         self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
+        self.stop_signal: int | None = None  # set by the signal handler (rerun swallows exceptions raised in it)
 
     # ------------------------------------------------------------ intake
     def _handle(self, item) -> None:
@@ -236,6 +237,8 @@ class Recorder:
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
         try:
             while self.finished is None:
+                if self.stop_signal is not None:
+                    raise Stop(self.stop_signal)
                 item = self.inbox.get(0.2)
                 while item is not None:
                     self._handle(item)
