@@ -121,16 +121,21 @@ class Recorder:
         elif family == "telemetry":
             step.telemetry[subject] = message
 
+    LAG = 10  # steps: a step still incomplete when the poses of k + LAG are in is logged as it is
+
     def _flush_ready(self, final: bool = False) -> None:
-        """Log complete steps in order. Step k is logged once the poses of step k+2 are all in,
-        which leaves a whole step for k's telemetry and plans to arrive; at the end, everything."""
+        """Log steps in order: step k once all its messages are in (poses, cmds, plans and
+        telemetry of every robot), or once the poses of step k + LAG are (something was lost);
+        at the end, everything."""
+        n = len(self.ids)
         while self.steps:
             k = min(self.steps)
-            later = self.steps.get(k + 2)
-            if not final and (later is None or len(later.poses) < len(self.ids)):
+            step, later = self.steps[k], self.steps.get(k + self.LAG)
+            complete = min(len(step.poses), len(step.cmds), len(step.plans), len(step.telemetry)) == n
+            if not (final or complete or (later is not None and len(later.poses) == n)):
                 return
-            step = self.steps.pop(k)
-            if len(step.poses) == len(self.ids):
+            self.steps.pop(k)
+            if len(step.poses) == n:
                 self._log_step(k, step)
             self.logged = k
 
@@ -249,12 +254,17 @@ class Recorder:
             token.undeclare()
             self.close()
 
+    def _complete(self, K: int) -> bool:
+        n, last, final = len(self.ids), self.steps.get(K - 1), self.steps.get(K)
+        return (final is not None and len(final.poses) == n
+                and (last is None or min(len(last.cmds), len(last.plans), len(last.telemetry)) == n))
+
     def close(self) -> None:
         """Log what has arrived and close the file (its footer makes `rerun rrd verify` pass).
         After "done", messages on other keys may still be on their way: wait (at most 1 s) for
-        the final poses of step K."""
+        the final poses of step K and everything of step K-1."""
         K, deadline = self.scenario.steps, time.monotonic() + (1.0 if self.finished == "done" else 0.05)
-        while time.monotonic() < deadline and len(self.steps.get(K, Step()).poses) < len(self.ids):
+        while time.monotonic() < deadline and not self._complete(K):
             item = self.inbox.get(0.02)
             while item is not None:
                 self._handle(item)
