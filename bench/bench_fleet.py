@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from launch.runner import run_in_process
-from launch.scenario import parse
+from launch.scenario import dumps, parse
 from launch.summary import cmd_sha256
 
 TEMPLATE = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
@@ -48,23 +48,6 @@ def chain_scenario(n: int, duration: float) -> dict:
     return raw
 
 
-def toml_dump(raw: dict) -> str:
-    """Enough TOML for a scenario's tables (numbers, strings, lists)."""
-    def value(v):
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = ["[scenario]", *(f"{k} = {value(v)}" for k, v in raw["scenario"].items())]
-    for section, table in raw.get("defaults", {}).items():
-        lines += ["", f"[defaults.{section}]", *(f"{k} = {value(v)}" for k, v in table.items())]
-    for robot in raw["robots"]:
-        lines += ["", "[[robots]]", *(f"{k} = {value(v)}" for k, v in robot.items())]
-    return "\n".join(lines) + "\n"
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20])
@@ -75,7 +58,7 @@ def main(argv=None) -> int:
         for n in args.sizes:
             raw = chain_scenario(n, args.duration)
             path = Path(tmp) / f"chain{n}.toml"
-            path.write_text(toml_dump(raw))
+            path.write_text(dumps(raw))
             scenario = parse(tomllib.loads(path.read_text()))
             reference = run_in_process(scenario)
             run_dir = Path(tmp) / f"run{n}"

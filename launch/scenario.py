@@ -17,6 +17,7 @@ to the raw tables before validation; `robots.<id>.<key>` addresses a robot by it
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from dataclasses import dataclass
@@ -476,6 +477,37 @@ def apply_override(raw: dict, path: list[str], value: Any) -> None:
     if not isinstance(node, dict) or not parts:
         raise ScenarioError(field, "does not name a table key")
     node[parts[0]] = value
+
+
+def dumps(raw: dict) -> str:
+    """Raw scenario tables back to TOML (numbers, strings, lists and tables of them)."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
+        return repr(v)
+
+    lines = []
+    for section in ("scenario", "defaults", "faults", "supervision"):
+        table = raw.get(section)
+        if not isinstance(table, dict):
+            continue
+        plain = {k: v for k, v in table.items() if not isinstance(v, dict)}
+        lines += [f"[{section}]", *(f"{k} = {value(v)}" for k, v in plain.items()), ""]
+        for name, sub in table.items():
+            if isinstance(sub, dict):
+                lines += [f"[{section}.{name}]", *(f"{k} = {value(v)}" for k, v in sub.items()), ""]
+    for robot in raw.get("robots", []):
+        lines += ["[[robots]]", *(f"{k} = {value(v)}" for k, v in robot.items()), ""]
+    for key, v in raw.items():  # anything else (invalid, but kept so validation can name it)
+        if key not in ("scenario", "defaults", "faults", "supervision", "robots"):
+            lines.insert(0, f"{key} = {value(v)}")
+    return "\n".join(lines) + "\n"
 
 
 def load(path: str | Path, overrides: list[str] = ()) -> Scenario:

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import SCENARIOS, scenario_path
 from launch.cli import main
-from launch.scenario import ScenarioError, load, parse
+from launch.scenario import ScenarioError, dumps, load, parse
 
 SHIPPED = sorted(p.stem for p in SCENARIOS.glob("*.toml"))
 
@@ -85,6 +85,9 @@ BAD = {
     "pose too short": (lambda r: _robot(r, "4").update(pose=[0.0, 0.0]), "robots.4.pose"),
     "unknown controller": (lambda r: _robot(r, "4").update(controller="pid"), "robots.4.controller"),
     "unknown terminal law": (lambda r: r["defaults"]["mpc"].update(terminal="lqr"), "defaults.mpc.terminal"),
+    "drop not a probability": (lambda r: r.update(faults={"links": {"plan": {"drop": 1.5}}}), "faults.links.plan.drop"),
+    "unknown key family": (lambda r: r.update(faults={"links": {"plans": {"drop": 0.1}}}), "faults.links.plans"),
+    "unknown restart policy": (lambda r: r.update(supervision={"restart": "always"}), "supervision.restart"),
     "script outside U": (lambda r: _robot(r, "1").update(script=[[60.0, 0.0, 5.0]]), "robots.1.script[0]"),
 }
 
@@ -97,6 +100,29 @@ def test_bad_scenario_is_rejected_naming_the_field(case, tmp_path, capsys):
     with pytest.raises(ScenarioError) as error:
         parse(raw)
     assert str(error.value).startswith(field), str(error.value)
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_fleet_run_rejects_a_bad_scenario_before_starting_anything(case, tmp_path, monkeypatch, capsys):
+    import launch.fleet
+
+    mutate, field = BAD[case]
+    raw = _raw()
+    mutate(raw)
+    path = tmp_path / "bad.toml"
+    path.write_text(dumps(raw))
+    started = []
+    monkeypatch.setattr(launch.fleet, "run_fleet", lambda **kw: started.append(kw) or 0)
+    assert main(["run", str(path), "--run-dir", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"scenario error: {field}"), err
+    assert not started and not (tmp_path / "run").exists()
+
+
+def test_dumps_round_trips_the_shipped_scenarios():
+    for name in SHIPPED:
+        raw = _raw(name)
+        assert tomllib.loads(dumps(raw)) == raw, name
 
 
 def test_bad_file_exits_2_with_one_line(tmp_path):
