@@ -35,6 +35,7 @@ def _parser() -> argparse.ArgumentParser:
     def bus_args(p):
         p.add_argument("--connect", required=True, metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
         p.add_argument("--run", required=True, metavar="RUN", help="run id shared by every process of the run")
+        p.add_argument("--auth", type=Path, help="credentials file (JSON: user, password) for the router's access control")
 
     modes = ("lockstep", "realtime")
     check = sub.add_parser("check", help="validate a scenario file")
@@ -49,9 +50,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--summary", type=Path, help="summary JSON path (default RUN_DIR/summary.json)")
     run.add_argument("--run-dir", type=Path, help="run directory (default runs/<scenario>-<timestamp>-<id>/)")
     run.add_argument("--quiet", action="store_true", help="print no progress")
+    run.add_argument("--insecure", action="store_true", help="no authentication or access control on the router")
 
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
+    router.add_argument("--config", help="json5 router configuration (authentication, access control)")
 
     world = sub.add_parser("world", help="the world process (plant)")
     scenario_args(world)
@@ -130,13 +133,16 @@ def _piece(args, scenario) -> int:
         if args.command == "router":
             from launch.router import run_router
 
-            run_router(listen=args.listen, log=log)
+            run_router(listen=args.listen, log=log, config=args.config)
             return 0
         from protocol.bus import client_session
         from protocol.keys import Keys
 
+        from launch.security import read_credentials
+
         keys = Keys(args.run)
-        with client_session(args.connect) as session:
+        auth = read_credentials(args.auth) if args.auth else None
+        with client_session(args.connect, auth) as session:
             if args.command == "world":
                 from world.process import World, WorldAbort
 
@@ -202,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
             from launch.fleet import run_fleet
 
             return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
-                             rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet)
+                             rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
+                             secure=not args.insecure)
         return _piece(args, scenario)
     except ScenarioError as error:
         print(f"scenario error: {error}", file=sys.stderr)

@@ -22,6 +22,7 @@ import zenoh
 
 from launch.runner import RunRecord
 from launch.scenario import Scenario
+from launch.security import make_security, read_credentials
 from launch.summary import build_summary, format_summary
 from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Inbox, Rejections, client_session
@@ -124,7 +125,7 @@ def _run_id(scenario: Scenario) -> str:
 
 
 def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
-              run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool) -> int:
+              run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool, secure: bool = True) -> int:
     log = process_logger("launcher")
     install_stop_handlers(deadline=6.0)  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
     run_id = _run_id(scenario)
@@ -136,6 +137,10 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
+    security = make_security(run_dir, run_id, [r.id for r in scenario.robots], endpoint) if secure else None
+
+    def auth(user: str) -> list[str]:
+        return ["--auth", str(security.credentials[user])] if security else []
     supervisor = Supervisor(run_dir)
     print(f"run {run_id}: {len(scenario.robots)} robots, {mode}, router {endpoint}, run directory {run_dir}", file=sys.stderr)
     stopped: str | None = None  # the signal that stopped the launcher
@@ -143,18 +148,19 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     bus = BusRecord(scenario, keys, log)
     watch = Watch(scenario, supervisor, bus, mode=mode, quiet=quiet)
     try:
-        router = supervisor.start("router", ["router", "--listen", endpoint])
+        router = supervisor.start("router", ["router", "--listen", endpoint, *(["--config", str(security.router_config)] if security else [])])
         if not wait_for_port(port, 20.0):
             raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
-        run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode}
+        run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode, "secure": security is not None,
+                    "observer": str(security.observer_config) if security else None}
         (run_dir / "run.json").write_text(json.dumps(run_info) + "\n")  # for observers: written once the router listens
-        recorder = supervisor.start("recorder", ["record", *common, "--out", str(record)])
+        recorder = supervisor.start("recorder", ["record", *common, *auth("recorder"), "--out", str(record)])
         for r in scenario.robots:
-            supervisor.start(f"agent-{r.id}", ["agent", *common, "--robot", r.id, "--mode", mode, "--rtf", str(rtf)])
-        with client_session(endpoint) as session:
+            supervisor.start(f"agent-{r.id}", ["agent", *common, *auth(f"robot-{r.id}"), "--robot", r.id, "--mode", mode, "--rtf", str(rtf)])
+        with client_session(endpoint, read_credentials(security.credentials["launcher"]) if security else None) as session:
             bus.subscribe(session)
-            world = supervisor.start("world", ["world", *common, "--mode", mode, "--rtf", str(rtf), "--expect", "recorder",
-                                               "--timing", str(run_dir / "timing.json")])
+            world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
+                                               "--expect", "recorder", "--timing", str(run_dir / "timing.json")])
             outcome = watch.run(world)
             if outcome == "done":
                 supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder")], timeout=10.0)

@@ -9,9 +9,10 @@ import zenoh
 from protocol.bus import zenoh_config
 
 
-def run_router(*, listen: list[str], log) -> None:
-    """Serve until SIGINT/SIGTERM (protocol.process.Stop)."""
-    with zenoh.open(zenoh_config(mode="router", listen=listen)):
+def run_router(*, listen: list[str], log, config: str | None = None) -> None:
+    """Serve until SIGINT/SIGTERM (protocol.process.Stop). `config`: a json5 router configuration
+    (authentication, access control) to which the listen endpoints are added."""
+    with zenoh.open(zenoh_config(mode="router", listen=listen, base=config)):
         log.info("router listening on %s", ", ".join(listen))
         print(f"router listening on {', '.join(listen)}", flush=True)
         while True:

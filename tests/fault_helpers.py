@@ -11,8 +11,16 @@ from pathlib import Path
 
 from conftest import scenario_path
 from fleet_helpers import FLEET, alive, assert_none_left, child_pids, summary_of
+import zenoh
+
 from protocol.bus import client_session
 from protocol.keys import Keys
+from launch.security import read_credentials
+
+
+def session_as(run_dir: Path, user: str, endpoint: str):
+    """A client session with one of the run's credentials (security/<user>.json)."""
+    return client_session(endpoint, read_credentials(run_dir / "security" / f"{user}.json"))
 
 
 class FleetUnderTest:
@@ -31,7 +39,8 @@ class FleetUnderTest:
             assert time.monotonic() < deadline, "no run.json"
             time.sleep(0.05)
         info = json.loads((self.run_dir / "run.json").read_text())
-        self.session = client_session(info["router"])
+        self.info = info
+        self.session = zenoh.open(zenoh.Config.from_file(info["observer"]))  # what observer.json5 is for
         keys = Keys(info["run"])
         self.session.declare_subscriber(keys.all_poses, self._on_pose)
         return self

@@ -15,7 +15,7 @@ import zenoh
 
 from badinput import BIG, bad_payloads
 from conftest import reference_run, scenario_path
-from fault_helpers import FleetUnderTest
+from fault_helpers import FleetUnderTest, session_as
 from fleet_helpers import FLEET, assert_none_left, read_recording, summary_of, verify_recording
 from launch.supervisor import free_port
 from protocol.bus import client_session
@@ -47,7 +47,10 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
         keys = Keys(info["run"])
         scenario, _, _ = reference_run("paper-c-chain5", ("scenario.duration=120.0",))
         ids = [r.id for r in scenario.robots]
-        with client_session(info["router"]) as session:
+        # a faulty or compromised peer: each key flooded with the credentials allowed to put on it
+        sessions = {user: session_as(tmp_path, user, info["router"]) for user in ["world", "observer", *(f"robot-{r}" for r in ids)]}
+        try:
+            session = sessions["observer"]
             seen, replay = [], []
             session.declare_subscriber(keys.all_poses, lambda s: seen.append(1))
             session.declare_subscriber(keys.all_robots("plan"), lambda s: replay.append((str(s.key_expr), s.payload.to_bytes())))
@@ -55,12 +58,13 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
             while len(seen) < 10 * len(ids):  # the run is under way (step 10)
                 assert launcher.poll() is None and time.monotonic() < deadline
                 time.sleep(0.01)
-            targets = [(keys.pose(r), "pose", r) for r in ids] + [(keys.clock, "clock", "world")]
-            targets += [(keys.robot(r, f), f, r) for r in ids for f in ("state", "plan", "cmd", "telemetry")]
-            publishers = {key: session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK) for key, _, _ in targets}
+            targets = [(keys.pose(r), "pose", r, "world") for r in ids] + [(keys.clock, "clock", "world", "world")]
+            targets += [(keys.robot(r, f), f, r, f"robot-{r}") for r in ids for f in ("state", "plan", "cmd", "telemetry")]
+            publishers = {key: sessions[user].declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                          for key, _, _, user in targets}
             rng = np.random.default_rng(2024)
-            while min(sent.get(key, 0) for key, _, _ in targets) < 1000:
-                for key, family, subject in targets:
+            while min(sent.get(key, 0) for key, _, _, _ in targets) < 1000:
+                for key, family, subject, _ in targets:
                     payloads = bad_payloads(rng, family, subject, horizon=6)
                     if sent.get(key, 0) < 40:
                         payloads += BIG
@@ -70,6 +74,9 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
                         publishers[key].put(payload)
                     sent[key] = sent.get(key, 0) + len(payloads)
             flood_done_while_running = launcher.poll() is None
+        finally:
+            for s in sessions.values():
+                s.close()
         _, err = launcher.communicate(timeout=300)
     finally:
         if launcher.poll() is None:

@@ -1,0 +1,110 @@
+"""Access control on by default: per-run credentials, deny by default (launch/security.py).
+
+Each test has a positive control in the same run, so that it cannot pass vacuously."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import time
+
+import pytest
+import zenoh
+
+from conftest import reference_run
+from fault_helpers import FleetUnderTest, session_as
+from protocol.bus import client_session
+from protocol.keys import Keys
+from protocol.messages import Plan, Pose, State, encode, now_ns
+
+pytestmark = pytest.mark.fleet
+LONG = ("--set", "scenario.duration=100.0")  # 500 lockstep steps: time to act during the run
+
+
+class Tap:
+    """A session that records every payload and liveliness key it sees on the run."""
+
+    def __init__(self, session, keys: Keys):
+        self.payloads, self.tokens = [], []
+        session.declare_subscriber(keys.everything, lambda s: self.payloads.append((str(s.key_expr), s.payload.to_bytes())))
+        session.liveliness().declare_subscriber(keys.prefix + "/alive/**", lambda s: self.tokens.append(str(s.key_expr)), history=True)
+
+    def saw(self, payload: bytes) -> bool:
+        return any(p == payload for _, p in self.payloads)
+
+
+def test_credentials_are_private_and_required(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *LONG) as fleet:
+        fleet.wait_step(5)
+        endpoint = fleet.info["router"]
+        for path in [*(tmp_path / "security").iterdir(), tmp_path / "observer.json5"]:
+            assert stat.S_IMODE(os.stat(path).st_mode) == 0o600, path
+        with session_as(tmp_path, "observer", endpoint):  # positive control: valid credentials connect
+            pass
+        with pytest.raises(zenoh.ZError):
+            client_session(endpoint).close()  # no credentials
+        user, _ = json.loads((tmp_path / "security" / "robot-2.json").read_text()).values()
+        with pytest.raises(zenoh.ZError):
+            client_session(endpoint, (user, "not-the-password")).close()
+        rc, err = fleet.finish()
+    assert rc == 0, err[-2000:]
+
+
+def test_a_robot_cannot_put_on_another_robots_keys_or_poses_or_declare_its_token(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *LONG) as fleet:
+        fleet.wait_step(20)
+        keys, endpoint = Keys(fleet.info["run"]), fleet.info["router"]
+        with session_as(tmp_path, "robot-3", endpoint) as watcher, session_as(tmp_path, "robot-2", endpoint) as robot2:
+            tap = Tap(watcher, keys)
+            time.sleep(0.3)
+            forged = []
+            for k in range(fleet.step + 1, fleet.step + 40):  # valid messages: they would change the run if delivered
+                forged += [
+                    (keys.robot("3", "plan"), encode(Plan(k=k, t=0.0, sender="3", stamp_ns=now_ns(), plan=((50.0, 0.3),) * 6))),
+                    (keys.robot("3", "state"), encode(State(k=k, t=0.0, sender="3", stamp_ns=now_ns(), pose=(0.0, 0.0, 0.0)))),
+                    (keys.pose("3"), encode(Pose(k=k, t=0.0, sender="world", stamp_ns=now_ns(), robot="3", pose=(0.0, 0.0, 0.0), u_applied=None))),
+                ]
+            for key, payload in forged:
+                robot2.put(key, payload)
+            forged_token = robot2.liveliness().declare_token(keys.alive("robot", "3", "forged"))
+            control = b"robot 2 on its own telemetry key"
+            robot2.put(keys.robot("2", "telemetry"), control)  # allowed: delivered (and rejected as garbage)
+            own_token = robot2.liveliness().declare_token(keys.alive("robot", "2", "control"))
+            time.sleep(1.0)
+            assert tap.saw(control) and keys.alive("robot", "2", "control") in tap.tokens  # positive controls
+            assert not any(tap.saw(payload) for _, payload in forged)
+            assert keys.alive("robot", "3", "forged") not in tap.tokens
+            forged_token.undeclare()
+            own_token.undeclare()
+        rc, err = fleet.finish()
+    assert rc == 0, err[-2000:]
+    _, _, reference = reference_run("paper-c-chain5", ("scenario.duration=100.0",))
+    for rid, robot in reference["robots"].items():
+        assert fleet.summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid  # the run's result is unchanged
+
+
+def test_the_observer_receives_everything_and_can_put_nothing(tmp_path):
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *LONG) as fleet:
+        fleet.wait_step(5)
+        keys, endpoint = Keys(fleet.info["run"]), fleet.info["router"]
+        with zenoh.open(zenoh.Config.from_file(str(tmp_path / "observer.json5"))) as observer, \
+                session_as(tmp_path, "robot-4", endpoint) as receiver, session_as(tmp_path, "world", endpoint) as world:
+            observed, received = Tap(observer, keys), Tap(receiver, keys)
+            time.sleep(1.0)
+            families = {keys.parse(k)[0] for k, _ in observed.payloads if keys.parse(k)}
+            assert families >= {"pose", "state", "plan", "cmd", "telemetry"}, families
+            assert any("/alive/robot/" in t for t in observed.tokens) and any("/alive/world/" in t for t in observed.tokens)
+            attempt = b"an observer's put"
+            for key in (keys.robot("2", "plan"), keys.pose("2"), keys.clock, keys.robot("4", "cmd")):
+                observer.put(key, attempt)
+            token = observer.liveliness().declare_token(keys.alive("robot", "5", "observer"))
+            control = b"the world's put"
+            world.put(keys.pose("1"), control)  # positive control: the world may put poses
+            time.sleep(1.0)
+            assert received.saw(control)
+            assert not received.saw(attempt)
+            assert keys.alive("robot", "5", "observer") not in received.tokens
+            token.undeclare()
+        rc, err = fleet.finish()
+    assert rc == 0, err[-2000:]
