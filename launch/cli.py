@@ -36,6 +36,7 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--connect", required=True, metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
         p.add_argument("--run", required=True, metavar="RUN", help="run id shared by every process of the run")
         p.add_argument("--auth", type=Path, help="credentials file (JSON: user, password) for the router's access control")
+        p.add_argument("--tls", type=Path, metavar="DIR", help="directory with ca.pem, client.pem, client.key (mutual TLS)")
 
     modes = ("lockstep", "realtime")
     check = sub.add_parser("check", help="validate a scenario file")
@@ -51,6 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--run-dir", type=Path, help="run directory (default runs/<scenario>-<timestamp>-<id>/)")
     run.add_argument("--quiet", action="store_true", help="print no progress")
     run.add_argument("--insecure", action="store_true", help="no authentication or access control on the router")
+    run.add_argument("--tls", action="store_true", help="the router listens on mutual TLS with a per-run CA")
 
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
@@ -142,7 +144,11 @@ def _piece(args, scenario) -> int:
 
         keys = Keys(args.run)
         auth = read_credentials(args.auth) if args.auth else None
-        with client_session(args.connect, auth) as session:
+        tls = None
+        if args.tls:
+            tls = {"root_ca_certificate": str(args.tls / "ca.pem"), "connect_certificate": str(args.tls / "client.pem"),
+                   "connect_private_key": str(args.tls / "client.key"), "enable_mtls": True}
+        with client_session(args.connect, auth, tls) as session:
             if args.command == "world":
                 from world.process import World, WorldAbort
 
@@ -209,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
 
             return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
                              rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
-                             secure=not args.insecure)
+                             secure=not args.insecure, tls=args.tls)
         return _piece(args, scenario)
     except ScenarioError as error:
         print(f"scenario error: {error}", file=sys.stderr)

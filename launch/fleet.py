@@ -23,6 +23,7 @@ import zenoh
 from launch.runner import RunRecord
 from launch.scenario import Scenario
 from launch.security import make_security, read_credentials
+from launch.tls import make_tls
 from launch.summary import build_summary, format_summary
 from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Inbox, Rejections, client_session
@@ -125,7 +126,8 @@ def _run_id(scenario: Scenario) -> str:
 
 
 def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
-              run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool, secure: bool = True) -> int:
+              run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool, secure: bool = True,
+              tls: bool = False) -> int:
     log = process_logger("launcher")
     install_stop_handlers(deadline=6.0)  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
     run_id = _run_id(scenario)
@@ -135,9 +137,18 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     summary_path = summary_path if summary_path is not None else run_dir / "summary.json"
     keys = Keys(run_id)
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
     common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
-    security = make_security(run_dir, run_id, [r.id for r in scenario.robots], endpoint) if secure else None
+    certificates = make_tls(run_dir / "tls") if tls else None
+    client_tls = certificates.client_config() if certificates else None
+    if certificates:
+        common += ["--tls", str(run_dir / "tls")]
+    security = (make_security(run_dir, run_id, [r.id for r in scenario.robots], endpoint, tls=client_tls,
+                              router_tls=certificates.router_config() if certificates else None) if secure else None)
+    router_config = security.router_config if security else None
+    if certificates and not security:
+        router_config = run_dir / "router.json5"
+        router_config.write_text(json.dumps({"transport": {"link": {"tls": certificates.router_config()}}}) + "\n")
 
     def auth(user: str) -> list[str]:
         return ["--auth", str(security.credentials[user])] if security else []
@@ -148,7 +159,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     bus = BusRecord(scenario, keys, log)
     watch = Watch(scenario, supervisor, bus, mode=mode, quiet=quiet)
     try:
-        router = supervisor.start("router", ["router", "--listen", endpoint, *(["--config", str(security.router_config)] if security else [])])
+        router = supervisor.start("router", ["router", "--listen", endpoint, *(["--config", str(router_config)] if router_config else [])])
         if not wait_for_port(port, 20.0):
             raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
         run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode, "secure": security is not None,
@@ -157,7 +168,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         recorder = supervisor.start("recorder", ["record", *common, *auth("recorder"), "--out", str(record)])
         for r in scenario.robots:
             supervisor.start(f"agent-{r.id}", ["agent", *common, *auth(f"robot-{r.id}"), "--robot", r.id, "--mode", mode, "--rtf", str(rtf)])
-        with client_session(endpoint, read_credentials(security.credentials["launcher"]) if security else None) as session:
+        with client_session(endpoint, read_credentials(security.credentials["launcher"]) if security else None, client_tls) as session:
             bus.subscribe(session)
             world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
                                                "--expect", "recorder", "--timing", str(run_dir / "timing.json")])

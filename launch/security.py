@@ -74,7 +74,10 @@ def access_control(run: str, robot_ids: list[str]) -> dict:
             "subjects": [{"id": u, "usernames": [u]} for u in users], "policies": policies}
 
 
-def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str) -> Security:
+def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str, tls: dict | None = None,
+                  router_tls: dict | None = None) -> Security:
+    """Credentials and configurations; `tls`/`router_tls`: the client's and the router's
+    transport/link/tls sections when the listener is on TLS."""
     directory = run_dir / "security"
     directory.mkdir(mode=0o700, exist_ok=True)
     users = ["world", "recorder", "launcher", "observer", *(f"robot-{r}" for r in robot_ids)]
@@ -86,6 +89,8 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str) 
         "transport": {"auth": {"usrpwd": {"user": "router", "password": passwords["router"], "dictionary_file": str(dictionary.resolve())}}},
         "access_control": access_control(run, robot_ids),
     }
+    if router_tls is not None:
+        router["transport"]["link"] = {"tls": router_tls}
     router_config = _private(directory / "router.json5", json.dumps(router, indent=1) + "\n")
     credentials = {u: _private(directory / f"{u}.json", json.dumps({"user": u, "password": passwords[u]}) + "\n") for u in users}
     observer = {
@@ -94,6 +99,8 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str) 
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": "observer", "password": passwords["observer"]}}},
     }
+    if tls is not None:
+        observer["transport"]["link"] = {"tls": tls}
     observer_config = _private(run_dir / "observer.json5", json.dumps(observer, indent=1) + "\n")
     return Security(directory, router_config, credentials, observer_config)
 

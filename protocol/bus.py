@@ -22,12 +22,15 @@ from protocol.messages import MAX_PAYLOAD, REASONS, MessageError
 
 
 def zenoh_config(*, mode: str, connect: list[str] | tuple[str, ...] = (), listen: list[str] | tuple[str, ...] = (),
-                 auth: tuple[str, str] | None = None, base: str | None = None) -> zenoh.Config:
+                 auth: tuple[str, str] | None = None, tls: dict | None = None, base: str | None = None) -> zenoh.Config:
     """A Zenoh configuration: mode "router", "client" or "peer", explicit endpoints, no multicast;
-    `auth` = (user, password) for user-password authentication; `base` a json5 file to start from."""
+    `auth` = (user, password) for user-password authentication; `tls` the transport/link/tls
+    section (certificates for mutual TLS); `base` a json5 file to start from."""
     config = zenoh.Config.from_file(base) if base else zenoh.Config()
     if auth is not None:
         config.insert_json5("transport/auth/usrpwd", json.dumps({"user": auth[0], "password": auth[1]}))
+    if tls is not None:
+        config.insert_json5("transport/link/tls", json.dumps(tls))
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     if connect:
@@ -37,10 +40,10 @@ def zenoh_config(*, mode: str, connect: list[str] | tuple[str, ...] = (), listen
     return config
 
 
-def client_session(connect: str, auth: tuple[str, str] | None = None) -> zenoh.Session:
-    """A client session of the router at `connect`. A wrong password looks like an unreachable
-    router: zenoh.ZError "Unable to connect"."""
-    return zenoh.open(zenoh_config(mode="client", connect=[connect], auth=auth))
+def client_session(connect: str, auth: tuple[str, str] | None = None, tls: dict | None = None) -> zenoh.Session:
+    """A client session of the router at `connect`. A wrong password or certificate looks like
+    an unreachable router: zenoh.ZError "Unable to connect"."""
+    return zenoh.open(zenoh_config(mode="client", connect=[connect], auth=auth, tls=tls))
 
 
 class Rejections:

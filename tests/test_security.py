@@ -108,3 +108,29 @@ def test_the_observer_receives_everything_and_can_put_nothing(tmp_path):
             token.undeclare()
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
+
+
+def test_tls_listener_refuses_a_client_without_a_valid_certificate(tmp_path):
+    from launch.tls import make_tls
+
+    with FleetUnderTest(tmp_path, "paper-c-chain5", "--tls", *LONG) as fleet:
+        fleet.wait_step(5)
+        endpoint = fleet.info["router"]
+        assert endpoint.startswith("tls/127.0.0.1:")
+        tls_dir = tmp_path / "tls"
+        credentials = json.loads((tmp_path / "security" / "observer.json").read_text())
+        auth = (credentials["user"], credentials["password"])
+        valid = {"root_ca_certificate": str(tls_dir / "ca.pem"), "connect_certificate": str(tls_dir / "client.pem"),
+                 "connect_private_key": str(tls_dir / "client.key"), "enable_mtls": True}
+        with client_session(endpoint, auth, valid):  # positive control: the run's client certificate
+            pass
+        with pytest.raises(zenoh.ZError):
+            client_session(endpoint, auth, {"root_ca_certificate": str(tls_dir / "ca.pem")}).close()  # no certificate
+        stranger = make_tls(tmp_path / "stranger").client_config()
+        with pytest.raises(zenoh.ZError):  # a certificate from another CA
+            client_session(endpoint, auth, {**stranger, "root_ca_certificate": str(tls_dir / "ca.pem")}).close()
+        with pytest.raises(zenoh.ZError):  # and no TLS at all
+            client_session(endpoint.replace("tls/", "tcp/"), auth).close()
+        rc, err = fleet.finish()
+    assert rc == 0, err[-2000:]
+    assert stat.S_IMODE(os.stat(tmp_path / "tls" / "client.key").st_mode) == 0o600
