@@ -245,7 +245,7 @@ class Recorder:
                 if self.stop_signal is not None:
                     raise Stop(self.stop_signal)
                 item = self.inbox.get(0.2)
-                while item is not None:
+                while item is not None and self.stop_signal is None:  # a busy bus must not delay a stop
                     self._handle(item)
                     item = self.inbox.get(0)
                 self._flush_ready()
@@ -266,7 +266,7 @@ class Recorder:
         K, deadline = self.scenario.steps, time.monotonic() + (1.0 if self.finished == "done" else 0.05)
         while time.monotonic() < deadline and not self._complete(K):
             item = self.inbox.get(0.02)
-            while item is not None:
+            while item is not None and time.monotonic() < deadline:
                 self._handle(item)
                 item = self.inbox.get(0)
         self._flush_ready(final=True)
