@@ -102,6 +102,8 @@ class World:
                     self._overdue[robot].discard(cmd.k)
                     self.missing[robot] -= 1
                     self.late[robot] += 1
+                    if self.late[robot] <= 3:
+                        self.log.warning("late cmd from robot %s for step %d (the world is at step %d)", robot, cmd.k, current)
                 raise MessageError("step", f"cmd for step {cmd.k}, already integrated")
             if cmd.k > current:
                 raise MessageError("step", f"cmd for step {cmd.k} while the world is at step {current}")
