@@ -47,7 +47,7 @@ class World:
         self.inbox = Inbox(self.rejections)
         self.late = {rid: 0 for rid in self.ids}
         self.missing = {rid: 0 for rid in self.ids}
-        self._cmds: dict[int, dict[str, np.ndarray]] = {}
+        self._cmds: dict[int, dict[str, tuple[np.ndarray, int]]] = {}  # step -> robot -> (u, receive time ns)
         self._applied_steps: set[int] = set()
         self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # steps integrated without their cmd
         self.step_latency_s: list[float] = []  # lockstep: poses of step k out -> last cmd(k) in
@@ -112,7 +112,7 @@ class World:
         except MessageError as error:
             self.rejections.add(error, key)
             return
-        self._cmds[cmd.k][robot] = np.array(cmd.u)
+        self._cmds[cmd.k][robot] = (np.array(cmd.u), received_ns)
 
     def _liveliness(self, key: str, appeared: bool, received_ns: int) -> None:
         parsed = self.keys.parse_alive(key)
@@ -202,16 +202,22 @@ class World:
                 self._clock(k, "abort", f"no cmd for step {k} from {missing} within {self.timeout:.0f} s")
                 raise WorldAbort(f"no cmd for step {k} from robots {missing} within {self.timeout:.0f} s")
             self._drain(0.5, k)
-        return np.array([self._cmds[k][rid] for rid in self.ids])
+        return np.array([self._cmds[k][rid][0] for rid in self.ids])
 
     def _wait_realtime(self, k: int, held: np.ndarray, deadline: float) -> np.ndarray:
+        """Integrate with the commands received by the deadline (by their receive time, so a
+        world that wakes a little late still counts what arrived in time)."""
+        deadline_ns = time.time_ns() + int((deadline - time.monotonic()) * 1e9)
         while (remaining := deadline - time.monotonic()) > 0:
             self._drain(remaining, k)
+        self._drain(0, k)  # what is already in the inbox
         got = self._cmds.get(k, {})
         inputs = held.copy()
         for n, rid in enumerate(self.ids):
-            if rid in got:
-                inputs[n] = got[rid]
+            if rid in got and got[rid][1] <= deadline_ns:
+                inputs[n] = got[rid][0]
+            elif rid in got:
+                self.late[rid] += 1  # arrived after its deadline, while the world was catching up
             elif not self.alive(rid):
                 inputs[n] = 0.0  # a lost robot is held still until an instance of it is back
             else:
