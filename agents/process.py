@@ -55,8 +55,6 @@ class Agent:
         self.scenario, self.robot_id, self.keys, self.session, self.log = scenario, robot_id, keys, session, log
         self.mode, self.timeout = mode, timeout
         period = scenario.dt / rtf
-        self.period_ns = int(period * 1e9)
-        self._pose_ref: tuple[int, int] | None = None  # (k, stamp_ns) of the last pose accepted in real time
         self.wait = 0.5 * period
         self.max_age_ns = int(3 * period * 1e9)
         self.robot = scenario.robot(robot_id)
@@ -141,18 +139,12 @@ class Agent:
             raise MessageError("step", f"message for step {k} while robot {self.robot_id} is at step {self.k}")
 
     def _check_pose_step(self, pose) -> None:
-        """Lockstep: the next steps only. Real time: any later step of the run (a robot that hung
-        or was restarted catches up), provided its stamp fits the world's pace since the last
-        pose accepted (a period per step, give or take two); a fresh robot takes the first
-        fresh pose as its reference."""
-        if self.mode == "lockstep" or pose.k < self.k or pose.k in self.poses or pose.k > self.scenario.steps:
-            self._check_step(pose.k, pose.k >= self.k and pose.k not in self.poses and pose.k <= self.scenario.steps)
-            return
-        if self._pose_ref is not None:
-            k0, stamp0 = self._pose_ref
-            if abs(pose.stamp_ns - stamp0 - (pose.k - k0) * self.period_ns) > 2 * self.period_ns:
-                raise MessageError("step", f"pose for step {pose.k} is out of time with the world's pace")
-        self._pose_ref = (pose.k, pose.stamp_ns)
+        """Lockstep: the next steps only. Real time: any later step of the run, so that a robot
+        that hung or was restarted catches up (the pose has passed the age check already, so
+        it is the world's current one)."""
+        ok = self.k <= pose.k <= self.scenario.steps and pose.k not in self.poses
+        if self.mode == "lockstep" or not ok:
+            self._check_step(pose.k, ok)
 
     # ------------------------------------------------------------ run
     def run(self) -> str:

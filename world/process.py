@@ -4,8 +4,9 @@ world.model.step_poses, is the only publisher of poses, and never runs a control
 Lockstep (default): publish q(k) for every robot, wait for every robot's cmd(k), integrate
 one dt, repeat. Deterministic: a lockstep run reproduces the in-process reference bit for bit.
 
-Real time: step k is integrated at wall time t0 + (k+1) dt / rtf with the latest command of
-each robot (zero-order hold; 0 before a robot's first command). A cmd(k) that arrives after
+Real time: step 0 waits for every robot's command (a start-up handshake); then step k is
+integrated at wall time t0 + (k+1) dt / rtf with the latest command of each robot received by
+then (zero-order hold). A cmd(k) that arrives after
 its step was integrated counts as late; one that never arrives counts as missing.
 
 Robot loss: the world watches every robot's liveliness token (keyed by instance, so a second
@@ -166,7 +167,12 @@ class World:
         for k in range(K):
             self.k = k
             self._publish_poses(k, poses, applied)
-            if self.mode == "lockstep":
+            if self.mode == "realtime" and k == 0:
+                # step 0 waits for every robot (their first messages set up Zenoh's routes and
+                # warm their controllers), then the wall clock starts
+                inputs = self._wait_lockstep(0)
+                start = time.monotonic() - dt / self.rtf
+            elif self.mode == "lockstep":
                 sent = time.perf_counter()
                 inputs = self._wait_lockstep(k)
                 self.step_latency_s.append(time.perf_counter() - sent)
