@@ -57,12 +57,14 @@ class World:
         self.lost_ns: dict[str, int] = {}
         self.k = 0
         self.loop_s: float | None = None
+        self.realtime_trace: list[tuple[int, int, int, int]] = []  # (k, poses out, last cmd in, deadline), ns
+        self._deadline_ns = 0
 
     # ------------------------------------------------------------ bus
     def _publishers(self):
         block = zenoh.CongestionControl.BLOCK
-        self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=block) for rid in self.ids}
-        self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block)
+        self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=block, express=True) for rid in self.ids}
+        self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block, express=True)
 
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
         message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
@@ -177,7 +179,10 @@ class World:
                 inputs = self._wait_lockstep(k)
                 self.step_latency_s.append(time.perf_counter() - sent)
             else:
+                published_ns = time.time_ns()
                 inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf)
+                arrivals = [t for _, t in self._cmds.get(k, {}).values()]
+                self.realtime_trace.append((k, published_ns, max(arrivals, default=0), self._deadline_ns))
             held = inputs
             applied = inputs
             self._applied_steps.add(k)
@@ -192,7 +197,11 @@ class World:
     def timing(self) -> dict:
         """Per-run timing: steps, loop wall time, and per-step latency (lockstep) in ms."""
         return {"mode": self.mode, "steps": len(self._applied_steps), "loop_s": self.loop_s,
-                "step_latency_ms": [round(s * 1e3, 4) for s in self.step_latency_s],
+                "step_latency_ms": [round(s * 1e3, 4) for s in self.step_latency_s]
+                or [round((last - out) / 1e6, 4) for _, out, last, _ in self.realtime_trace if last],
+                "realtime_slack_ms": [round((deadline - last) / 1e6, 3) for _, _, last, deadline in self.realtime_trace if last],
+                "publish_lag_ms": [round((out - (deadline - int(self.scenario.dt / self.rtf * 1e9))) / 1e6, 3)
+                                   for _, out, _, deadline in self.realtime_trace],
                 "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()}}
 
     def _wait_lockstep(self, k: int) -> np.ndarray:
@@ -213,7 +222,7 @@ class World:
     def _wait_realtime(self, k: int, held: np.ndarray, deadline: float) -> np.ndarray:
         """Integrate with the commands received by the deadline (by their receive time, so a
         world that wakes a little late still counts what arrived in time)."""
-        deadline_ns = time.time_ns() + int((deadline - time.monotonic()) * 1e9)
+        deadline_ns = self._deadline_ns = time.time_ns() + int((deadline - time.monotonic()) * 1e9)
         while (remaining := deadline - time.monotonic()) > 0:
             self._drain(remaining, k)
         self._drain(0, k)  # what is already in the inbox
