@@ -89,7 +89,7 @@ class Agent:
         delay_line = DelayLine() if any(faults.link(f) and faults.link(f).delay for f in LINK_FAMILIES) else None
         self.pub = {}
         for family in ("state", "plan", "cmd", "telemetry"):
-            publisher = self.session.declare_publisher(keys.robot(rid, family), congestion_control=block, express=True)
+            publisher = self.session.declare_publisher(keys.robot(rid, family), congestion_control=block)
             link = faults.link(family)
             self.pub[family] = publisher if link is None else FaultyPublisher(publisher, link, rng, delay_line)
 

@@ -119,9 +119,7 @@ def _piece(args, scenario) -> int:
     """One process of a distributed run: router, world, agent or recorder."""
     import signal
 
-    from protocol.process import Stop, die_with_parent, install_stop_handlers, process_logger, responsive_callbacks
-
-    responsive_callbacks()
+    from protocol.process import Stop, die_with_parent, install_stop_handlers, process_logger
 
     recorder: list = []  # the Recorder, once made: its loop winds down on a stop flag
     if args.command == "agent" and args.robot in scenario.faults.ignore_stop:
@@ -190,7 +188,6 @@ def _piece(args, scenario) -> int:
                 return 1
             from world.recorder import Recorder
 
-            os.nice(10)  # recording must not take CPU from the control loop: world, agents and router go first
             recorder.append(Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out)))
             outcome = recorder[0].run()
             log.info("recording %s closed (%s)", args.out, outcome)

@@ -30,7 +30,7 @@ from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Inbox, Rejections, client_session
 from protocol.keys import WORLD, Keys
 from protocol.messages import MessageError, decode
-from protocol.process import Stop, install_stop_handlers, process_logger, responsive_callbacks
+from protocol.process import Stop, install_stop_handlers, process_logger
 
 
 class BusRecord:
@@ -131,7 +131,6 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
               tls: bool = False) -> int:
     log = process_logger("launcher")
     install_stop_handlers(deadline=6.0)  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
-    responsive_callbacks()
     run_id = _run_id(scenario)
     run_dir = Path(run_dir) if run_dir is not None else Path("runs") / run_id
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -174,7 +173,6 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
             bus.subscribe(session)
             world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
                                                "--expect", "recorder", "--timing", str(run_dir / "timing.json")])
-            os.nice(5)  # watching comes after controlling (the children keep their own priority)
             outcome = watch.run(world)
             if outcome == "done":
                 supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder")], timeout=10.0)

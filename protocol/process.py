@@ -44,13 +44,6 @@ def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None
     signal.signal(signal.SIGTERM, handler)
 
 
-def responsive_callbacks() -> None:
-    """Let Zenoh's threads get the GIL quickly for subscriber callbacks (the default 5 ms switch
-    interval lets a busy main thread hold back a process's reception, and with congestion
-    control BLOCK a slow receiver holds back the router and with it the whole fleet)."""
-    sys.setswitchinterval(0.0005)
-
-
 def process_logger(name: str) -> logging.Logger:
     log = logging.getLogger(name)
     if not log.handlers:

@@ -63,8 +63,8 @@ class World:
     # ------------------------------------------------------------ bus
     def _publishers(self):
         block = zenoh.CongestionControl.BLOCK
-        self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=block, express=True) for rid in self.ids}
-        self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block, express=True)
+        self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=block) for rid in self.ids}
+        self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block)
 
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
         message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
