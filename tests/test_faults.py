@@ -176,6 +176,7 @@ def test_losing_the_world_or_the_router_stops_every_agent(tmp_path, victim):
 def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
     with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=8.0") as fleet:
         fleet.wait_step(40)
+        at_kill = fleet.step
         fleet.kill("recorder")
         rc, err = fleet.finish()
     assert rc != 0 and "recorder" in err
@@ -189,7 +190,8 @@ def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
     assert verify_recording(repaired).returncode == 0
     frame = read_recording(repaired, free_port())
     steps = len(frame["/map/robots/heading:Arrows2D:origins"].dropna())
-    assert 30 <= steps <= 41, steps  # logged up to the kill, less what was not flushed
+    # logged up to the kill, less what was not yet flushed (or held back, at most LAG steps)
+    assert at_kill - 12 <= steps <= at_kill + 2, (steps, at_kill)
 
 
 @pytest.mark.parametrize("target", ["launcher", "agent-3", "world", "recorder"])
