@@ -177,7 +177,9 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
             if outcome == "done":
                 supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder")], timeout=10.0)
                 supervisor.wait([recorder], timeout=30.0)
-            bus.pump(0.2)
+                bus.pump(0.2)
+            else:
+                _teardown(supervisor)  # at once, before this session closes
     except Stop as stop:
         stopped = str(stop)
         print(f"\nstopped by {stop}: stopping the fleet", file=sys.stderr)
@@ -277,7 +279,7 @@ class Watch:
             self.bus.pump(0.05)
             verdict = self._check_children(world)
             if verdict is not None:
-                self.bus.pump(0.3)
+                self.bus.pump(0.1)
                 if not self.bus.done:
                     return verdict
             now = time.monotonic()
