@@ -103,9 +103,6 @@ class Agent:
         if parsed is None:
             return
         family, subject = parsed
-        if payload is None:
-            self.rejections.add(MessageError("size", "oversized payload"), key)
-            return
         try:
             if family == "clock":
                 clock = decode(payload, expect="clock", subject=WORLD)

@@ -12,7 +12,6 @@ not stop within 1.5 s is killed. What happens when a child ends early: `Watch`.
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import sys
 import time
@@ -28,7 +27,7 @@ from launch.tls import make_tls
 from launch.summary import build_summary, format_summary
 from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Inbox, Rejections, client_session
-from protocol.keys import WORLD, Keys
+from protocol.keys import Keys
 from protocol.messages import MessageError, decode
 from protocol.process import Stop, install_stop_handlers, process_logger
 
@@ -67,7 +66,7 @@ class BusRecord:
 
     def _handle(self, key, payload, recv_ns) -> None:
         parsed = self.keys.parse(key)
-        if parsed is None or payload is None:
+        if parsed is None:
             return
         family, subject = parsed
         if family != "clock" and subject not in self.ids:

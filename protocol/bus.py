@@ -101,12 +101,18 @@ class Inbox:
         self._queue.put((key, sample.payload.to_bytes(), time.time_ns()))
 
     def get(self, timeout: float | None):
-        """(key, payload bytes, None if oversized, or a liveliness marker; receive time ns),
-        or None after `timeout` seconds."""
-        try:
-            return self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        """(key, payload bytes or a liveliness marker, receive time ns), or None after `timeout`
+        seconds. Oversized payloads are counted as rejected ("size") here and skipped."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                item = self._queue.get(timeout=remaining)
+            except queue.Empty:
+                return None
+            if item[1] is not None:
+                return item
+            self._rejections.add(MessageError("size", f"payload over {MAX_PAYLOAD} bytes, dropped unread"), item[0])
 
 
 class DelayLine:

@@ -18,7 +18,6 @@ from conftest import reference_run, scenario_path
 from fault_helpers import FleetUnderTest, session_as
 from fleet_helpers import FLEET, assert_none_left, read_recording, summary_of, verify_recording
 from launch.supervisor import free_port
-from protocol.bus import client_session
 from protocol.keys import Keys
 
 pytestmark = pytest.mark.fleet

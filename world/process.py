@@ -28,7 +28,7 @@ import zenoh
 from launch.scenario import Scenario
 from protocol.bus import APPEARED, VANISHED, Inbox, Rejections
 from protocol.keys import WORLD, Keys
-from protocol.messages import Clock, Cmd, MessageError, Pose, decode, encode, now_ns
+from protocol.messages import Clock, MessageError, Pose, decode, encode, now_ns
 from protocol.process import instance_id
 from world.model import step_poses
 
@@ -95,9 +95,6 @@ class World:
         if parsed is None or parsed[0] != "cmd" or parsed[1] not in self.ids:
             return
         robot = parsed[1]
-        if payload is None:
-            self.rejections.add(MessageError("size", "oversized payload"), key)
-            return
         try:
             cmd = decode(payload, expect="cmd", subject=robot)
             if cmd.k in self._applied_steps:

@@ -89,9 +89,6 @@ class Recorder:
         if parsed is None:
             return
         family, subject = parsed
-        if payload is None:
-            self.rejections.add(MessageError("size", "oversized payload"), key)
-            return
         if family != "clock" and subject not in self.ids:
             return
         try:
