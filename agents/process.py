@@ -132,6 +132,8 @@ class Agent:
     def _check_step(self, k: int, ok: bool) -> None:
         """The past, a replay or a duplicate; or more than AHEAD steps beyond the newest pose."""
         newest = max(self.k, max(self.poses, default=self.k))
+        if self.mode == "realtime" and self.k == 0 and not self.poses:
+            newest = self.scenario.steps  # a robot (re)started mid-run does not know the step yet
         if not ok or k > newest + self.AHEAD:
             raise MessageError("step", f"message for step {k} while robot {self.robot_id} is at step {self.k}")
 
@@ -171,12 +173,12 @@ class Agent:
                 raise AgentAbort(f"no progress at step {self.k} for {self.timeout:.0f} s")
 
     def _try_step(self) -> bool:
-        if self.k not in self.poses:
-            newer = [k for k in self.poses if k > self.k]
-            if self.mode != "realtime" or not newer:
-                return False
-            self.k = max(newer)  # real time: it fell behind, act on the newest pose
+        newer = [k for k in self.poses if k > self.k]
+        if self.mode == "realtime" and newer:
+            self.k = max(newer)  # real time: act on the newest pose (it fell behind, or its step could not complete)
             self._pose_seen_at = None
+        if self.k not in self.poses:
+            return False
         if self.k >= self.scenario.steps:
             return False  # the world's final pose: nothing to decide
         k, q_j = self.k, np.array(self.poses[self.k])
