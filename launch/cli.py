@@ -125,7 +125,7 @@ def _piece(args, scenario) -> int:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # test double: a process that ignores SIGINT and SIGTERM
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     elif args.command == "record":  # rerun swallows exceptions raised inside its calls: use a flag
-        install_stop_handlers(on_stop=lambda signum: [setattr(r, "stop_signal", signum) for r in recorder])
+        install_stop_handlers(deadline=1.5, on_stop=lambda signum: [setattr(r, "stop_signal", signum) for r in recorder])
     else:
         install_stop_handlers()
     die_with_parent()

@@ -207,7 +207,7 @@ def _teardown(supervisor: Supervisor) -> None:
     that ignores the stop is killed after 1.5 s), then the router, which carried their traffic."""
     children = supervisor.children
     supervisor.stop([c for c in children if c.name != "router"], grace=1.5)
-    supervisor.stop([c for c in children if c.name == "router"], grace=0.5)
+    supervisor.stop([c for c in children if c.name == "router"], grace=0.3)
 
 
 def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:

@@ -18,7 +18,7 @@ class Stop(Exception):
         self.signum = signum
 
 
-STOP_DEADLINE = 1.5  # s: after a stop signal a process is gone by then, whatever Zenoh's close does
+STOP_DEADLINE = 1.0  # s: after a stop signal a process is gone by then, whatever Zenoh's close does
 
 
 def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None:
