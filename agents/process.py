@@ -173,12 +173,12 @@ class Agent:
                 raise AgentAbort(f"no progress at step {self.k} for {self.timeout:.0f} s")
 
     def _try_step(self) -> bool:
-        newer = [k for k in self.poses if k > self.k]
-        if self.mode == "realtime" and newer:
-            self.k = max(newer)  # real time: act on the newest pose (it fell behind, or its step could not complete)
-            self._pose_seen_at = None
         if self.k not in self.poses:
-            return False
+            newer = [k for k in self.poses if k > self.k]
+            if self.mode != "realtime" or not newer:
+                return False
+            self.k = max(newer)  # real time: it fell behind, act on the newest pose
+            self._pose_seen_at = None
         if self.k >= self.scenario.steps:
             return False  # the world's final pose: nothing to decide
         k, q_j = self.k, np.array(self.poses[self.k])
@@ -187,6 +187,9 @@ class Agent:
             self.pub["state"].put(encode(State(k=k, t=k * self.scenario.dt, sender=self.robot_id, stamp_ns=now_ns(), pose=tuple(q_j))))
         leader_pose, leader_plan, plan_source, state_source = self._leader_inputs(k)
         if self.leader and leader_pose is None:
+            newer = [s for s in self.poses if s > k]
+            if self.mode == "realtime" and newer:  # this step cannot complete: move on to the newest pose
+                self.k, self._pose_seen_at = max(newer), None
             return False  # still waiting for the leader
         if k in self.stalls:
             time.sleep(self.stalls.pop(k))  # test double: a control loop that hangs inside a step

@@ -26,9 +26,9 @@ from launch.security import make_security, read_credentials
 from launch.tls import make_tls
 from launch.summary import build_summary, format_summary
 from launch.supervisor import Supervisor, free_port, wait_for_port
-from protocol.bus import Inbox, Rejections, client_session
+from protocol.bus import Inbox, Rejections, client_session, decode_observed
 from protocol.keys import Keys
-from protocol.messages import MessageError, decode
+from protocol.messages import MessageError
 from protocol.process import Stop, install_stop_handlers, process_logger
 
 
@@ -65,17 +65,14 @@ class BusRecord:
             item = self.inbox.get(0)
 
     def _handle(self, key, payload, recv_ns) -> None:
-        parsed = self.keys.parse(key)
-        if parsed is None:
-            return
-        family, subject = parsed
-        if family != "clock" and subject not in self.ids:
-            return
         try:
-            message = decode(payload, expect=family, subject=subject)
+            observed = decode_observed(self.keys, self.ids, key, payload)
         except MessageError as error:
             self.rejections.add(error, key)
             return
+        if observed is None:
+            return
+        family, subject, message = observed
         K = self.scenario.steps
         if family == "clock":
             self.clock = message

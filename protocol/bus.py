@@ -18,7 +18,8 @@ import time
 
 import zenoh
 
-from protocol.messages import MAX_PAYLOAD, REASONS, MessageError
+from protocol.keys import Keys
+from protocol.messages import MAX_PAYLOAD, REASONS, Message, MessageError, decode
 
 
 def zenoh_config(*, mode: str, connect: list[str] | tuple[str, ...] = (), listen: list[str] | tuple[str, ...] = (),
@@ -113,6 +114,21 @@ class Inbox:
             if item[1] is not None:
                 return item
             self._rejections.add(MessageError("size", f"payload over {MAX_PAYLOAD} bytes, dropped unread"), item[0])
+
+
+def decode_observed(keys: Keys, robot_ids, key: str, payload: bytes, plan_lengths: dict[str, int] | None = None):
+    """For observers of a whole run (launcher, recorder): (family, subject, message) of a data
+    message on one of the run's keys about one of its robots, None for any other key; raises
+    MessageError for a bad message."""
+    parsed = keys.parse(key)
+    if parsed is None:
+        return None
+    family, subject = parsed
+    if family != "clock" and subject not in robot_ids:
+        return None
+    length = plan_lengths.get(subject) if family == "plan" and plan_lengths else None
+    message: Message = decode(payload, expect=family, subject=subject, plan_length=length)
+    return family, subject, message
 
 
 class DelayLine:

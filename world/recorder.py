@@ -30,9 +30,9 @@ import rerun.blueprint as rrb
 
 from agents.geometry import formation_errors, separation_bearing
 from launch.scenario import Scenario
-from protocol.bus import Inbox, Rejections
+from protocol.bus import Inbox, Rejections, decode_observed
 from protocol.keys import Keys
-from protocol.messages import MessageError, decode
+from protocol.messages import MessageError
 from protocol.process import Stop, instance_id
 from world.model import numeric_rollout
 
@@ -85,18 +85,14 @@ class Recorder:
     # ------------------------------------------------------------ intake
     def _handle(self, item) -> None:
         key, payload, recv_ns = item
-        parsed = self.keys.parse(key)
-        if parsed is None:
-            return
-        family, subject = parsed
-        if family != "clock" and subject not in self.ids:
-            return
         try:
-            message = decode(payload, expect=family, subject=subject,
-                             plan_length=self.plan_lengths.get(subject) if family == "plan" else None)
+            observed = decode_observed(self.keys, self.ids, key, payload, self.plan_lengths)
         except MessageError as error:
             self.rejections.add(error, key)
             return
+        if observed is None:
+            return
+        family, subject, message = observed
         if family == "clock":
             if message.phase in ("done", "abort"):
                 self.finished = message.phase
