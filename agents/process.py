@@ -188,7 +188,8 @@ class Agent:
         leader_pose, leader_plan, plan_source, state_source = self._leader_inputs(k)
         if self.leader and leader_pose is None:
             newer = [s for s in self.poses if s > k]
-            if self.mode == "realtime" and newer:  # this step cannot complete: move on to the newest pose
+            overdue = self._pose_seen_at is not None and time.monotonic() - self._pose_seen_at > self.wait
+            if self.mode == "realtime" and newer and overdue:  # this step cannot complete: move on to the newest pose
                 self.k, self._pose_seen_at = max(newer), None
             return False  # still waiting for the leader
         if k in self.stalls:
