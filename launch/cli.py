@@ -118,14 +118,14 @@ def _piece(args, scenario) -> int:
     """One process of a distributed run: router, world, agent or recorder."""
     import signal
 
-    from protocol.process import Stop, die_with_parent, install_stop_handlers, process_logger
+    from protocol.process import Stop, StopFlag, die_with_parent, install_stop_handlers, process_logger
 
-    recorder: list = []  # the Recorder, once made: its loop winds down on a stop flag
+    stop_flag = StopFlag()  # the recorder's loop winds down on it
     if args.command == "agent" and args.robot in scenario.faults.ignore_stop:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # test double: a process that ignores SIGINT and SIGTERM
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     elif args.command == "record":  # rerun swallows exceptions raised inside its calls: use a flag
-        install_stop_handlers(deadline=1.5, on_stop=lambda signum: [setattr(r, "stop_signal", signum) for r in recorder])
+        install_stop_handlers(deadline=1.5, on_stop=stop_flag)
     else:
         install_stop_handlers()
     die_with_parent()
@@ -187,8 +187,7 @@ def _piece(args, scenario) -> int:
                 return 1
             from world.recorder import Recorder
 
-            recorder.append(Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out)))
-            outcome = recorder[0].run()
+            outcome = Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out), stop=stop_flag).run()
             log.info("recording %s closed (%s)", args.out, outcome)
             return 0
     except Stop as stop:

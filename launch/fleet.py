@@ -5,8 +5,8 @@ robot, then the world (which waits for every robot's and the recorder's liveline
 before step 0). The launcher itself watches the bus (clock, poses, telemetry) for progress
 and for the summary. It waits for the world's "done", lets every child exit, stops the
 router, and exits 0 only if every child ended cleanly. On Ctrl-C (SIGINT or SIGTERM) it stops
-world, agents and recorder (which closes the recording), then the router; a child that does
-not stop within 1.5 s is killed. What happens when a child ends early: `Watch`.
+world and agents, then the recorder (which closes the recording), then the router; a child
+that does not stop within 1.5 s of its turn is killed. What happens when a child ends early: `Watch`.
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ class BusRecord:
         self.leader_sources = {rid: ["missing"] * K for rid in self.ids}  # telemetry's leader_plan, per step
         self.clock = None  # last clock message
         self.progress = 0  # the latest step whose pose was seen
+        self.progress_at: float | None = None  # and when
         self.started_at = self.finished_at = None
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)
@@ -82,7 +83,8 @@ class BusRecord:
                 self.finished_at = time.monotonic()
         elif family == "pose" and 0 <= message.k <= K:
             n = self.ids.index(subject)
-            self.progress = max(self.progress, message.k)
+            if message.k > self.progress:
+                self.progress, self.progress_at = message.k, time.monotonic()
             self.poses[message.k, n] = message.pose
             if message.k > 0 and message.u_applied is not None:
                 self.applied[message.k - 1, n] = message.u_applied
@@ -108,11 +110,20 @@ class BusRecord:
         while a robot was lost: `missing_telemetry` per robot counts them)."""
         return bool(np.isfinite(self.poses).all() and np.isfinite(self.applied).all())
 
+    def steps_run(self) -> int:
+        """The scenario's K once the world said "done"; for a run stopped or aborted before its
+        end, the steps whose poses all came in (the summary covers those)."""
+        if self.clock is not None and self.clock.phase == "done":
+            return self.scenario.steps
+        seen = np.isfinite(self.poses).all(axis=(1, 2))
+        return int(np.argmin(seen)) - 1 if not seen.all() else self.scenario.steps
+
     def run_record(self) -> RunRecord:
-        record = RunRecord(robot_ids=self.ids, poses=self.poses, inputs=self.applied)
-        record.modes, record.costs, record.solve_ms = self.modes, self.costs, self.solve_ms
-        if self.started_at is not None and self.finished_at is not None:
-            record.wall_time = self.finished_at - self.started_at
+        ran = max(self.steps_run(), 0)
+        record = RunRecord(robot_ids=self.ids, poses=self.poses[:ran + 1], inputs=self.applied[:ran])
+        record.modes, record.costs, record.solve_ms = self.modes[:ran], self.costs[:ran], self.solve_ms[:ran]
+        if self.started_at is not None:
+            record.wall_time = (self.finished_at or self.progress_at or self.started_at) - self.started_at
         return record
 
 
@@ -200,15 +211,19 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
 
 
 def _teardown(supervisor: Supervisor) -> None:
-    """Everyone but the router at once (the recorder closes its recording meanwhile; a child
-    that ignores the stop is killed after 1.5 s), then the router, which carried their traffic."""
+    """The world and the agents at once (a child that ignores the stop is killed after 1.5 s),
+    then the recorder, which logs what they sent last and closes its file with the machine to
+    itself, then the router, which carried their traffic."""
     children = supervisor.children
-    supervisor.stop([c for c in children if c.name != "router"], grace=1.5)
+    supervisor.stop([c for c in children if c.name not in ("recorder", "router")], grace=1.5)
+    supervisor.stop([c for c in children if c.name == "recorder"], grace=1.5)
     supervisor.stop([c for c in children if c.name == "router"], grace=0.3)
 
 
 def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:
+    ran = max(bus.steps_run(), 0)
     summary = build_summary(scenario, bus.run_record(), mode=mode)
+    summary["steps_planned"] = scenario.steps
     summary["run"] = run_id
     summary["complete"] = bus.complete()
     summary["outcome"] = outcome
@@ -224,11 +239,11 @@ def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *
         if len(marks) == 2 and marks[1][0] > marks[0][0]:
             (k0, c0), (k1, c1) = marks
             robot["cpu_ms_per_step"] = (c1 - c0) / (k1 - k0) * 1e3
-        sources = bus.leader_sources[rid]
+        sources = bus.leader_sources[rid][:ran]
         if scenario.robot(rid).leader is not None:
             robot["leader_inputs"] = {s: sources.count(s) for s in sorted(set(sources))}
             robot["leader_input_runs"] = _runs(sources)
-        robot["missing_telemetry"] = sum(1 for row in bus.modes if row[bus.ids.index(rid)] == "missing")
+        robot["missing_telemetry"] = sum(1 for row in bus.modes[:ran] if row[bus.ids.index(rid)] == "missing")
     return summary
 
 

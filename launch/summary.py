@@ -69,10 +69,12 @@ def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int) -> 
     return formation_errors(record.poses[k, i], record.poses[k, j], robot.setpoint.cartesian, robot.setpoint.polar)
 
 
-def segment_end_steps(scenario: Scenario) -> list[int]:
+def segment_end_steps(scenario: Scenario, steps: int | None = None) -> list[int]:
+    """The steps at which the root's script segments end, within the first `steps` (default K)."""
     root = scenario.robot(scenario.graph.roots[0])
     script = build_controller(scenario, root.id)
-    return [k for k in script.segment_end_steps if k <= scenario.steps]
+    last = scenario.steps if steps is None else steps
+    return [k for k in script.segment_end_steps if k <= last]
 
 
 def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
@@ -92,7 +94,7 @@ def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
         "final_pose": [float(x) for x in record.poses[-1, j]],
         "final_error": _errors_at(scenario, record, robot_id, record.steps) if follower else None,
         "segment_end_errors": (
-            [{"step": k, "t": k * scenario.dt, **_errors_at(scenario, record, robot_id, k)} for k in segment_end_steps(scenario)]
+            [{"step": k, "t": k * scenario.dt, **_errors_at(scenario, record, robot_id, k)} for k in segment_end_steps(scenario, record.steps)]
             if follower else None
         ),
         "first_terminal_step": next((k for k, m in enumerate(modes) if m == "terminal"), None),

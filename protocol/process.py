@@ -18,6 +18,21 @@ class Stop(Exception):
         self.signum = signum
 
 
+class StopFlag:
+    """A stop signal remembered for a main loop to act on (see install_stop_handlers' on_stop)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def __call__(self, signum: int) -> None:
+        self.signum = signum
+
+    def check(self) -> None:
+        """Raise Stop if a stop signal has come."""
+        if self.signum is not None:
+            raise Stop(self.signum)
+
+
 STOP_DEADLINE = 1.0  # s: after a stop signal a process is gone by then, whatever Zenoh's close does
 
 
@@ -29,10 +44,15 @@ def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None
     router is gone can take long)."""
     import threading
 
+    def expire(signum: int) -> None:
+        print(f"{os.path.basename(sys.argv[0])}[{os.getpid()}]: still unwinding {deadline:.1f} s after "
+              f"{signal.Signals(signum).name}: exiting now", file=sys.stderr, flush=True)
+        os._exit(128 + signum)
+
     def handler(signum, frame):
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # one stop is enough: a second one must not
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # interrupt the unwinding (a recording closing)
-        watchdog = threading.Timer(deadline, os._exit, args=(128 + signum,))
+        watchdog = threading.Timer(deadline, expire, args=(signum,))
         watchdog.daemon = True
         watchdog.start()
         if on_stop is not None:

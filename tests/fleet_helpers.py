@@ -65,6 +65,19 @@ def verify_recording(path: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
+def assert_recording_closed(run_dir: Path) -> None:
+    """run.rrd passes `rerun rrd verify` (it has its footer: the recorder closed it); if not,
+    say what the recorder logged and how it ended."""
+    result = verify_recording(run_dir / "run.rrd")
+    if result.returncode == 0:
+        return
+    log = run_dir / "recorder.log"
+    tail = log.read_text()[-1500:] if log.exists() else "(no recorder.log)"
+    summary = run_dir / "summary.json"
+    ended = json.loads(summary.read_text()).get("processes", {}).get("recorder") if summary.exists() else None
+    raise AssertionError(f"recording not closed: {result.stderr.strip()[-300:]}\nrecorder: {ended}\n{tail}")
+
+
 def read_recording(path: Path, port: int):
     """The recording as a pandas frame indexed by sim_time (rerun's catalog reader, on loopback)."""
     import rerun as rr

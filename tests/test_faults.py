@@ -16,7 +16,7 @@ import zenoh
 from badinput import BIG, bad_payloads
 from conftest import reference_run, scenario_path
 from fault_helpers import FleetUnderTest, session_as
-from fleet_helpers import FLEET, assert_none_left, read_recording, summary_of, verify_recording
+from fleet_helpers import FLEET, assert_none_left, assert_recording_closed, read_recording, summary_of, verify_recording
 from launch.supervisor import free_port
 from protocol.keys import Keys
 
@@ -169,7 +169,7 @@ def test_losing_the_world_or_the_router_stops_every_agent(tmp_path, victim):
     for name, process in summary["processes"].items():
         if name.startswith("agent-"):
             assert process["exit"] == "exit code 1", (name, process)  # it stopped by itself, with an error
-    assert verify_recording(tmp_path / "run.rrd").returncode == 0  # the recorder was stopped, and closed its file
+    assert_recording_closed(tmp_path)  # the recorder was stopped, and closed its file
 
 
 def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
@@ -205,7 +205,7 @@ def test_sigterm_or_sigint_to_any_process_stops_everything_within_2_s(tmp_path, 
         assert fleet.gone_within(2.0), target
         rc, err = fleet.finish()
     assert rc != 0
-    assert verify_recording(tmp_path / "run.rrd").returncode == 0
+    assert_recording_closed(tmp_path)
 
 
 def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_period(tmp_path):
@@ -219,7 +219,7 @@ def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_period(tmp_path)
     processes = fleet.summary["processes"]
     assert processes["agent-3"]["killed_after_grace"] and processes["agent-3"]["exit"] == "killed by SIGKILL"
     assert not processes["agent-2"]["killed_after_grace"]
-    assert verify_recording(tmp_path / "run.rrd").returncode == 0
+    assert_recording_closed(tmp_path)
 
 
 def test_ten_percent_of_plans_dropped_in_real_time_still_converges(tmp_path):

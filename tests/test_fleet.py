@@ -3,6 +3,7 @@ and a check after each run that none of them is left."""
 
 from __future__ import annotations
 
+import math
 import signal
 import subprocess
 import time
@@ -12,7 +13,7 @@ import pytest
 
 from conftest import reference_run, scenario_path
 from criteria import CRITERIA
-from fleet_helpers import FLEET, assert_none_left, read_recording, run_fleet, summary_of, verify_recording
+from fleet_helpers import FLEET, assert_none_left, assert_recording_closed, read_recording, run_fleet, summary_of, verify_recording
 from launch.supervisor import free_port
 
 pytestmark = pytest.mark.fleet
@@ -117,7 +118,11 @@ def test_ctrl_c_stops_everything_and_keeps_the_recording(tmp_path):
             launcher.kill()
         assert_none_left(tmp_path)
     assert launcher.returncode == 130, err[-2000:]  # stopped by SIGINT
-    assert verify_recording(tmp_path / "run.rrd").returncode == 0
+    assert_recording_closed(tmp_path)
     frame = read_recording(tmp_path / "run.rrd", free_port())
     assert len(frame["/map/robots/heading:Arrows2D:origins"].dropna()) > 5
-    assert summary_of(tmp_path)["outcome"] == "stopped by SIGINT"
+    summary = summary_of(tmp_path)
+    assert summary["outcome"] == "stopped by SIGINT" and not summary["complete"]
+    # the summary covers the steps that were run, with finite errors at the last one
+    assert 0 < summary["steps"] < summary["steps_planned"] == 300
+    assert all(math.isfinite(v) for v in summary["robots"]["5"]["final_error"].values())

@@ -33,7 +33,7 @@ from launch.scenario import Scenario
 from protocol.bus import Inbox, Rejections, decode_observed
 from protocol.keys import Keys
 from protocol.messages import MessageError
-from protocol.process import Stop, instance_id
+from protocol.process import StopFlag, instance_id
 from world.model import numeric_rollout
 
 MODE_COLOURS = {
@@ -69,8 +69,9 @@ def blueprint() -> rrb.Blueprint:
 
 
 class Recorder:
-    def __init__(self, *, scenario: Scenario, keys: Keys, session, log: logging.Logger, path: str):
+    def __init__(self, *, scenario: Scenario, keys: Keys, session, log: logging.Logger, path: str, stop: StopFlag | None = None):
         self.scenario, self.keys, self.session, self.log, self.path = scenario, keys, session, log, path
+        self.stop = stop or StopFlag()  # set by the signal handler: rerun swallows exceptions raised inside its calls
         self.ids = tuple(r.id for r in scenario.robots)
         self.followers = tuple(r.id for r in scenario.robots if r.leader is not None)
         self.rejections = Rejections(log)
@@ -80,7 +81,6 @@ class Recorder:
         self.logged = -1  # last step logged
         self.finished: str | None = None
         self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
-        self.stop_signal: int | None = None  # set by the signal handler (rerun swallows exceptions raised in it)
 
     # ------------------------------------------------------------ intake
     def _handle(self, item) -> None:
@@ -224,6 +224,8 @@ class Recorder:
 
     # ------------------------------------------------------------ run
     def run(self) -> str:
+        """Record until the run is done or aborted (its outcome) or a stop signal (raises Stop)."""
+        self.stop.check()  # stopped before the recording began: no file
         rr.init("formation-fleet", recording_id=self.keys.run)
         rr.save(self.path, default_blueprint=blueprint())
         self._log_static()
@@ -235,17 +237,18 @@ class Recorder:
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
         try:
             while self.finished is None:
-                if self.stop_signal is not None:
-                    raise Stop(self.stop_signal)
+                self.stop.check()
                 item = self.inbox.get(0.2)
-                while item is not None and self.stop_signal is None:  # a busy bus must not delay a stop
+                while item is not None and self.stop.signum is None:  # a busy bus must not delay a stop
                     self._handle(item)
                     item = self.inbox.get(0)
                 self._flush_ready()
             return self.finished
         finally:
-            token.undeclare()
-            self.close()
+            try:
+                self.close()  # the file first: it is what a stop must not lose
+            finally:
+                token.undeclare()
 
     def _complete(self, K: int) -> bool:
         n, last, final = len(self.ids), self.steps.get(K - 1), self.steps.get(K)
@@ -256,13 +259,20 @@ class Recorder:
         """Log what has arrived and close the file (its footer makes `rerun rrd verify` pass).
         After "done", messages on other keys may still be on their way: wait (at most 1 s) for
         the final poses of step K and everything of step K-1."""
-        K, deadline = self.scenario.steps, time.monotonic() + (1.0 if self.finished == "done" else 0.05)
+        began = time.monotonic()
+        K, deadline = self.scenario.steps, began + (1.0 if self.finished == "done" else 0.05)
         while time.monotonic() < deadline and not self._complete(K):
             item = self.inbox.get(0.02)
             while item is not None and time.monotonic() < deadline:
                 self._handle(item)
                 item = self.inbox.get(0)
-        self._flush_ready(final=True)
-        if self.rejections.nonzero():
-            rr.log("events", rr.TextLog(f"rejected messages: {self.rejections.nonzero()}", level="WARN"))
-        rr.disconnect()
+        pending = len(self.steps)
+        try:
+            self._flush_ready(final=True)
+            if self.rejections.nonzero():
+                rr.log("events", rr.TextLog(f"rejected messages: {self.rejections.nonzero()}", level="WARN"))
+        finally:
+            flushed = time.monotonic()
+            rr.disconnect()
+        self.log.info("recording closed: last step %d, %d pending steps logged in %.0f ms, file closed in %.0f ms",
+                      self.logged, pending, (flushed - began) * 1e3, (time.monotonic() - flushed) * 1e3)
