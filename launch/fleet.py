@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import secrets
+import signal
 import sys
 import time
 from pathlib import Path
@@ -177,19 +178,21 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         for r in scenario.robots:
             supervisor.start(f"agent-{r.id}", ["agent", *common, *auth(f"robot-{r.id}"), "--robot", r.id, "--mode", mode, "--rtf", str(rtf)])
         with client_session(endpoint, read_credentials(security.credentials["launcher"]) if security else None, client_tls) as session:
-            bus.subscribe(session)
-            world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
-                                               "--expect", "recorder", "--timing", str(run_dir / "timing.json")])
-            outcome = watch.run(world)
-            if outcome == "done":
-                supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder")], timeout=10.0)
-                supervisor.wait([recorder], timeout=30.0)
-                bus.pump(0.2)
-            else:
-                _teardown(supervisor)  # at once, before this session closes
+            try:
+                bus.subscribe(session)
+                world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
+                                                   "--expect", "recorder", "--timing", str(run_dir / "timing.json")])
+                outcome = watch.run(world)
+                if outcome == "done":
+                    supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder")], timeout=10.0)
+                    supervisor.wait([recorder], timeout=30.0)
+                    bus.pump(0.2)
+            except Stop as stop:
+                stopped = _stopping(stop)
+            finally:
+                _teardown(supervisor, router=False)  # on any outcome or stop, before this session closes
     except Stop as stop:
-        stopped = str(stop)
-        print(f"\nstopped by {stop}: stopping the fleet", file=sys.stderr)
+        stopped = _stopping(stop)
     except RuntimeError as error:
         print(f"fleet run: {error}", file=sys.stderr)
     finally:
@@ -210,14 +213,21 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     return 0 if ok else 1
 
 
-def _teardown(supervisor: Supervisor) -> None:
+def _stopping(stop: Stop) -> str:
+    print(f"\nstopped by {stop}: stopping the fleet", file=sys.stderr)
+    return str(stop)
+
+
+def _teardown(supervisor: Supervisor, *, router: bool = True) -> None:
     """The world and the agents at once (a child that ignores the stop is killed after 1.5 s),
     then the recorder, which logs what they sent last and closes its file with the machine to
-    itself, then the router, which carried their traffic."""
+    itself, then (unless router=False) the router, which carried their traffic. Children that
+    have ended already are skipped, so this may be called again."""
     children = supervisor.children
     supervisor.stop([c for c in children if c.name not in ("recorder", "router")], grace=1.5)
     supervisor.stop([c for c in children if c.name == "recorder"], grace=1.5)
-    supervisor.stop([c for c in children if c.name == "router"], grace=0.3)
+    if router:
+        supervisor.stop([c for c in children if c.name == "router"], grace=0.3)
 
 
 def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:
@@ -264,12 +274,16 @@ def _json_default(value):
     raise TypeError(type(value))
 
 
+STOPPED_CODES = (130, 143, -signal.SIGALRM)  # SIGINT, SIGTERM, or the stop watchdog after either
+
+
 class Watch:
     """Follows the run: progress, and what to do when a child ends before the world's "done".
 
     - the world or the router ends: the run is over (failed);
-    - any process stopped by SIGINT/SIGTERM (exit 130/143) that the launcher did not stop: an
-      operator stopped a piece of the fleet, so the whole fleet stops;
+    - any process stopped by SIGINT/SIGTERM (exit 130/143, or SIGALRM if its unwinding hung:
+      protocol.process) that the launcher did not stop: an operator stopped a piece of the
+      fleet, so the whole fleet stops;
     - an agent dies otherwise (killed, crashed): it is restarted if the scenario says
       restart = "on-failure" and fewer than max_restarts happened within `window` seconds;
       otherwise the run goes on without it (the world holds it still in real time; in lockstep
@@ -315,7 +329,7 @@ class Watch:
                 # the agents notice by themselves (the world's token vanishes): let them exit first
                 self.supervisor.wait([c for c in self.supervisor.children if c.name.startswith("agent-")], timeout=1.5)
                 return f"failed: {what}"
-            if code in (130, 143) and not child.stop_requested:
+            if code in STOPPED_CODES and not child.stop_requested:
                 return f"stopped: {what}"
             if child.name.startswith("agent-") and self._may_restart():
                 child.replaced = True

@@ -66,6 +66,8 @@ class Child:
         code = self.returncode
         if code is None:
             return "running"
+        if code == -signal.SIGALRM:
+            return "killed by SIGALRM (its stop watchdog: unwinding hung)"
         if code < 0:
             return f"killed by {signal.Signals(-code).name}"
         return f"exit code {code}"

@@ -9,9 +9,11 @@ import signal
 import sys
 
 
-class Stop(Exception):
+class Stop(BaseException):
     """Raised in the main thread by SIGINT or SIGTERM, so `with zenoh.open(...)` blocks unwind
-    (Zenoh's callback threads would otherwise keep a process alive at exit)."""
+    (Zenoh's callback threads would otherwise keep a process alive at exit). A BaseException,
+    like KeyboardInterrupt, so that no `except Exception` (such as decode's, around msgpack)
+    can swallow it."""
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
@@ -34,14 +36,23 @@ class StopFlag:
 
 
 STOP_DEADLINE = 1.0  # s: after a stop signal a process is gone by then, whatever Zenoh's close does
+BACKSTOP = 0.5  # s after the deadline: the kernel ends the process (SIGALRM) if Python could not
 
 
 def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None:
     """SIGINT/SIGTERM raise Stop in the main thread (so `with` blocks unwind and files close),
     or, with `on_stop`, call on_stop(signum) and let the main loop wind down (for code that runs
-    inside libraries which swallow exceptions, such as rerun's logging). Either way a watchdog
-    ends the process `deadline` seconds later if unwinding hangs (closing a Zenoh session whose
-    router is gone can take long)."""
+    inside libraries which swallow exceptions, such as rerun's logging).
+
+    Either way the stop arms three watchdogs, in case unwinding hangs (closing a Zenoh session
+    whose router is gone can take long):
+      deadline             a Python thread says so on stderr and exits with 128 + signum;
+      deadline + 0.25 s    faulthandler (a C thread: it needs no GIL) writes every thread's
+                           stack to stderr, for the log, should the process still be there;
+      deadline + 0.5 s     SIGALRM, left at its default action, ends the process from the
+                           kernel even if a native call holds the GIL forever.
+    An exit by SIGALRM therefore always means "stopped, and its unwinding hung"."""
+    import faulthandler
     import threading
 
     def expire(signum: int) -> None:
@@ -55,6 +66,9 @@ def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None
         watchdog = threading.Timer(deadline, expire, args=(signum,))
         watchdog.daemon = True
         watchdog.start()
+        faulthandler.dump_traceback_later(deadline + BACKSTOP / 2, exit=False, file=sys.stderr)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        signal.setitimer(signal.ITIMER_REAL, deadline + BACKSTOP)
         if on_stop is not None:
             on_stop(signum)
             return
