@@ -69,3 +69,19 @@ def test_a_hang_that_holds_the_gil_is_ended_by_the_kernel_after_a_stack_dump():
     assert "still unwinding" not in err  # the Python watchdog could not run
     assert "Timeout (0:00:00.55" in err and "<string>" in err, err  # faulthandler's dump names the hanging frame
     assert took >= 0.8, took  # deadline + BACKSTOP
+
+
+def test_a_stop_that_lands_inside_decoding_is_not_taken_for_a_bad_message(monkeypatch):
+    # decode() turns every msgpack error into MessageError("msgpack"); a stop signal whose
+    # handler runs at that moment must still stop the process (Stop is a BaseException)
+    import msgpack
+
+    from protocol.messages import decode
+    from protocol.process import Stop
+
+    def interrupted(*args, **kwargs):
+        raise Stop(signal.SIGINT)
+
+    monkeypatch.setattr(msgpack, "unpackb", interrupted)
+    with pytest.raises(Stop):
+        decode(b"\x80", expect="pose", subject="1")
