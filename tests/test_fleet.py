@@ -96,7 +96,7 @@ def test_realtime_chain_at_dt_0_1_runs_at_wall_clock_rate(realtime_run):
     assert late <= 0.10 * 5 * 80, summary["late_commands"]
 
 
-@pytest.mark.xfail(strict=False, reason="measured: in about a third of 8 s runs the whole fleet stalls once for "
+@pytest.mark.xfail(strict=False, reason="measured: in some 8 s runs (1 in 3 to 1 in 10) the whole fleet stalls once for "
                    "50-130 ms and 1-2 commands per robot come late (README, Performance); zero is the target")
 def test_realtime_chain_at_dt_0_1_has_no_late_commands(realtime_run):
     assert all(n == 0 for n in realtime_run["late_commands"].values()), realtime_run["late_commands"]
