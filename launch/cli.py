@@ -14,13 +14,23 @@ started); 1 a run or process failed; 130 / 143 stopped by SIGINT / SIGTERM.
 
 from __future__ import annotations
 
-import argparse
-import json
+import signal
 import sys
-import time
-from pathlib import Path
 
-from launch.scenario import ScenarioError, load
+# Until a command installs its own stop handling (protocol.process), SIGINT and SIGTERM end the
+# process at once, from the kernel: no KeyboardInterrupt traceback out of whatever import was
+# running (the imports take a large part of a second), and nothing to lose yet. An exception
+# raised by a handler is not safe here: importlib ignores it inside its own callbacks.
+signal.signal(signal.SIGINT, signal.SIG_DFL)
+signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+import argparse  # noqa: E402  (after the signal dispositions, on purpose)
+import json  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from launch.scenario import ScenarioError, load  # noqa: E402
+from protocol.process import Stop  # noqa: E402
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -116,10 +126,10 @@ def _in_process(args, scenario) -> int:
 
 def _piece(args, scenario) -> int:
     """One process of a distributed run: router, world, agent or recorder."""
-    import signal
+    from protocol.process import StopFlag, die_with_parent, install_stop_handlers, process_logger
 
-    from protocol.process import Stop, StopFlag, die_with_parent, install_stop_handlers, process_logger
-
+    name = args.command if args.command != "agent" else f"agent-{args.robot}"
+    log = process_logger(name)
     stop_flag = StopFlag()  # the recorder's loop winds down on it
     if args.command == "agent" and args.robot in scenario.faults.ignore_stop:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # test double: a process that ignores SIGINT and SIGTERM
@@ -128,10 +138,8 @@ def _piece(args, scenario) -> int:
         install_stop_handlers(deadline=1.5, on_stop=stop_flag)
     else:
         install_stop_handlers()
-    die_with_parent()
-    name = args.command if args.command != "agent" else f"agent-{args.robot}"
-    log = process_logger(name)
-    try:
+    try:  # at once: a stop may come at any moment from here on
+        die_with_parent()
         if args.command == "router":
             from launch.router import run_router
 
@@ -219,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as error:
         print(f"scenario error: {error}", file=sys.stderr)
         return 2
+    except Stop as stop:  # a stop that came before the command's own handling began (start-up)
+        print(f"fleet {args.command}: stopped by {stop} while starting", file=sys.stderr)
+        return 128 + stop.signum
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import secrets
-import signal
 import sys
 import time
 from pathlib import Path
@@ -30,7 +29,7 @@ from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Inbox, Rejections, client_session, decode_observed
 from protocol.keys import Keys
 from protocol.messages import MessageError
-from protocol.process import Stop, install_stop_handlers, process_logger
+from protocol.process import STOP_EXIT_CODES, Stop, install_stop_handlers, process_logger
 
 
 class BusRecord:
@@ -274,16 +273,12 @@ def _json_default(value):
     raise TypeError(type(value))
 
 
-STOPPED_CODES = (130, 143, -signal.SIGALRM)  # SIGINT, SIGTERM, or the stop watchdog after either
-
-
 class Watch:
     """Follows the run: progress, and what to do when a child ends before the world's "done".
 
     - the world or the router ends: the run is over (failed);
-    - any process stopped by SIGINT/SIGTERM (exit 130/143, or SIGALRM if its unwinding hung:
-      protocol.process) that the launcher did not stop: an operator stopped a piece of the
-      fleet, so the whole fleet stops;
+    - any process ended by SIGINT/SIGTERM (protocol.process.STOP_EXIT_CODES) that the launcher
+      did not stop: an operator stopped a piece of the fleet, so the whole fleet stops;
     - an agent dies otherwise (killed, crashed): it is restarted if the scenario says
       restart = "on-failure" and fewer than max_restarts happened within `window` seconds;
       otherwise the run goes on without it (the world holds it still in real time; in lockstep
@@ -329,7 +324,7 @@ class Watch:
                 # the agents notice by themselves (the world's token vanishes): let them exit first
                 self.supervisor.wait([c for c in self.supervisor.children if c.name.startswith("agent-")], timeout=1.5)
                 return f"failed: {what}"
-            if code in STOPPED_CODES and not child.stop_requested:
+            if code in STOP_EXIT_CODES and not child.stop_requested:
                 return f"stopped: {what}"
             if child.name.startswith("agent-") and self._may_restart():
                 child.replaced = True

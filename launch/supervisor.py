@@ -1,5 +1,7 @@
 """Child processes of a fleet run: started with subprocess (never fork), logged to files,
-stopped by PID (SIGINT, a bounded wait, then SIGKILL), reaped with their resource usage."""
+stopped by PID (SIGTERM, a bounded wait, then SIGKILL), reaped with their resource usage.
+SIGTERM rather than SIGINT: a child still in interpreter start-up, before any handler of ours,
+then ends quietly (SIGTERM's default action) instead of printing a KeyboardInterrupt traceback."""
 
 from __future__ import annotations
 
@@ -13,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from protocol.process import PARENT_ENV
+from protocol.process import PARENT_ENV, STOP_EXIT_CODES
 
 
 def free_port() -> int:
@@ -52,7 +54,7 @@ class Child:
         code = self.returncode
         if code is None or code == 0 or self.replaced:
             return False
-        return self.killed or not (self.stop_requested and code in (130, 143))
+        return self.killed or not (self.stop_requested and code in STOP_EXIT_CODES)
 
     @property
     def pid(self) -> int:
@@ -88,7 +90,9 @@ class Supervisor:
             )
         child = Child(name, process, log_path, args=list(args))
         self.children.append(child)
-        (self.run_dir / "pids.json").write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
+        pids = self.run_dir / "pids.json"  # replaced whole, so a reader never sees half of it
+        pids.with_suffix(".tmp").write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
+        pids.with_suffix(".tmp").replace(pids)
         return child
 
     def poll(self, child: Child) -> int | None:
@@ -120,12 +124,12 @@ class Supervisor:
         return [c for c in self.children if c.failed]
 
     def stop(self, children: list[Child], *, grace: float = 1.5) -> None:
-        """SIGINT each running child, wait up to `grace` seconds, then SIGKILL the rest."""
+        """SIGTERM each running child, wait up to `grace` seconds, then SIGKILL the rest."""
         for child in children:
             if self.poll(child) is None:
                 child.stop_requested = True
                 try:
-                    os.kill(child.pid, signal.SIGINT)
+                    os.kill(child.pid, signal.SIGTERM)
                 except ProcessLookupError:
                     pass
         if not self.wait(children, grace):

@@ -35,6 +35,12 @@ class StopFlag:
             raise Stop(self.signum)
 
 
+STOP_EXIT_CODES = (
+    128 + signal.SIGINT, 128 + signal.SIGTERM,  # its stop handler ran (or the Python watchdog)
+    -signal.SIGINT, -signal.SIGTERM,  # stopped while starting, before the handlers (launch.cli)
+    -signal.SIGALRM,  # the stop watchdog's kernel backstop: its unwinding hung
+)  # return codes of a process that a stop signal ended
+
 STOP_DEADLINE = 1.0  # s: after a stop signal a process is gone by then, whatever Zenoh's close does
 BACKSTOP = 0.5  # s after the deadline: the kernel ends the process (SIGALRM) if Python could not
 

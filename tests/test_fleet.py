@@ -13,7 +13,7 @@ import pytest
 
 from conftest import reference_run, scenario_path
 from criteria import CRITERIA
-from fleet_helpers import FLEET, assert_none_left, assert_recording_closed, read_recording, run_fleet, summary_of, verify_recording
+from fleet_helpers import FLEET, assert_none_left, assert_recording_closed, child_pids, read_recording, run_fleet, summary_of, verify_recording
 from launch.supervisor import free_port
 
 pytestmark = pytest.mark.fleet
@@ -100,6 +100,31 @@ def test_realtime_chain_at_dt_0_1_runs_at_wall_clock_rate(realtime_run):
                    "50-130 ms and 1-2 commands per robot come late (README, Performance); zero is the target")
 def test_realtime_chain_at_dt_0_1_has_no_late_commands(realtime_run):
     assert all(n == 0 for n in realtime_run["late_commands"].values()), realtime_run["late_commands"]
+
+
+@pytest.mark.parametrize("started", ["router", "agent-5", "world"])
+def test_ctrl_c_while_the_fleet_starts_stops_it_cleanly(tmp_path, started):
+    # the stop lands while children are still importing or in the start-up handshake (just
+    # after the launcher started `started`): the launcher ends without a traceback anywhere
+    # and leaves no process behind
+    command = [*FLEET, "run", str(scenario_path("paper-c-chain5")), "--run-dir", str(tmp_path), "--quiet", "--mode", "realtime"]
+    launcher = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        start = time.monotonic()
+        while started not in child_pids(tmp_path):
+            assert launcher.poll() is None, launcher.communicate()
+            assert time.monotonic() - start < 60
+            time.sleep(0.01)
+        launcher.send_signal(signal.SIGINT)
+        _, err = launcher.communicate(timeout=30)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        assert_none_left(tmp_path)
+    assert launcher.returncode == 130, err[-2000:]
+    logs = [err] + [log.read_text() for log in tmp_path.glob("*.log")]
+    assert not any("Traceback" in text for text in logs), [t[-1500:] for t in logs if "Traceback" in t]
+    assert "stopped by SIGINT" in err
 
 
 def test_ctrl_c_stops_everything_and_keeps_the_recording(tmp_path):

@@ -18,8 +18,8 @@ CHILD = """
 import ctypes, sys, time
 from protocol.process import Stop, install_stop_handlers
 install_stop_handlers(deadline=0.3)
-print("ready", flush=True)
 try:
+    print("ready", flush=True)  # inside the try: the signal may come at once
     while True:
         time.sleep(0.01)
 except Stop:
