@@ -226,7 +226,9 @@ def _teardown(supervisor: Supervisor, *, router: bool = True) -> None:
     supervisor.stop([c for c in children if c.name not in ("recorder", "router")], grace=1.5)
     supervisor.stop([c for c in children if c.name == "recorder"], grace=1.5)
     if router:
-        supervisor.stop([c for c in children if c.name == "router"], grace=0.3)
+        # a router takes ~0.27 s to close even when idle (measured): 1.2 s lets its own 1 s
+        # watchdog act before the SIGKILL would count it as failed
+        supervisor.stop([c for c in children if c.name == "router"], grace=1.2)
 
 
 def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:
