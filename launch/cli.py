@@ -145,7 +145,9 @@ def _piece(args, scenario) -> int:
 
             run_router(listen=args.listen, log=log, config=args.config)
             return 0
-        from protocol.bus import client_session
+        import zenoh
+
+        from protocol.bus import CONNECT_TIMEOUT_S, client_session
         from protocol.keys import Keys
 
         from launch.security import read_credentials
@@ -156,7 +158,13 @@ def _piece(args, scenario) -> int:
         if args.tls:
             tls = {"root_ca_certificate": str(args.tls / "ca.pem"), "connect_certificate": str(args.tls / "client.pem"),
                    "connect_private_key": str(args.tls / "client.key"), "enable_mtls": True}
-        with client_session(args.connect, auth, tls) as session:
+        try:
+            session = client_session(args.connect, auth, tls)
+        except zenoh.ZError as error:
+            log.error("cannot reach the router at %s within %.0f s (a wrong password or certificate looks the same): %s",
+                      args.connect, CONNECT_TIMEOUT_S, error)
+            return 1
+        with session:
             if args.command == "world":
                 from world.process import World, WorldAbort
 

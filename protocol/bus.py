@@ -41,10 +41,18 @@ def zenoh_config(*, mode: str, connect: list[str] | tuple[str, ...] = (), listen
     return config
 
 
-def client_session(connect: str, auth: tuple[str, str] | None = None, tls: dict | None = None) -> zenoh.Session:
-    """A client session of the router at `connect`. A wrong password or certificate looks like
-    an unreachable router: zenoh.ZError "Unable to connect"."""
-    return zenoh.open(zenoh_config(mode="client", connect=[connect], auth=auth, tls=tls))
+CONNECT_TIMEOUT_S = 10.0  # a client keeps trying this long: the router may start after it, or be busy
+
+
+def client_session(connect: str, auth: tuple[str, str] | None = None, tls: dict | None = None,
+                   timeout: float = CONNECT_TIMEOUT_S) -> zenoh.Session:
+    """A client session of the router at `connect`, retrying (every 0.1 s, backing off to 0.5 s)
+    for up to `timeout` seconds; then zenoh.ZError "Unable to connect". A wrong password or
+    certificate looks like an unreachable router."""
+    config = zenoh_config(mode="client", connect=[connect], auth=auth, tls=tls)
+    config.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))
+    config.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
+    return zenoh.open(config)
 
 
 class Rejections:

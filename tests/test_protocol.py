@@ -91,3 +91,29 @@ def test_keys():
     assert keys.parse_alive("fleet/run-1/alive/robot/2/abc123") == ("robot", "2", "abc123")
     with pytest.raises(ValueError):
         Keys("bad/run")
+
+
+def test_a_client_waits_for_a_router_that_starts_after_it_and_gives_up_on_none():
+    import subprocess
+    import sys
+    import time
+
+    import zenoh
+
+    from launch.supervisor import free_port
+    from protocol.bus import client_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    started = time.monotonic()
+    with pytest.raises(zenoh.ZError):  # nobody listens: it gives up after its timeout
+        client_session(endpoint, timeout=1.0)
+    assert time.monotonic() - started >= 1.0
+    router = subprocess.Popen(["bash", "-c", f"sleep 1; exec {sys.executable} -m launch.cli router --listen {endpoint}"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with client_session(endpoint, timeout=20.0) as session:  # the router comes up a second later
+            assert str(session.zid())
+    finally:
+        router.terminate()
+        router.wait(10)
+    assert router.returncode in (143, -15)  # stopped by us, by PID; nothing left

@@ -43,10 +43,10 @@ def test_credentials_are_private_and_required(tmp_path):
         with session_as(tmp_path, "observer", endpoint):  # positive control: valid credentials connect
             pass
         with pytest.raises(zenoh.ZError):
-            client_session(endpoint).close()  # no credentials
+            client_session(endpoint, timeout=1.0).close()  # no credentials (1 s of retries: it never gets in)
         user, _ = json.loads((tmp_path / "security" / "robot-2.json").read_text()).values()
         with pytest.raises(zenoh.ZError):
-            client_session(endpoint, (user, "not-the-password")).close()
+            client_session(endpoint, (user, "not-the-password"), timeout=1.0).close()
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
 
@@ -125,12 +125,12 @@ def test_tls_listener_refuses_a_client_without_a_valid_certificate(tmp_path):
         with client_session(endpoint, auth, valid):  # positive control: the run's client certificate
             pass
         with pytest.raises(zenoh.ZError):
-            client_session(endpoint, auth, {"root_ca_certificate": str(tls_dir / "ca.pem")}).close()  # no certificate
+            client_session(endpoint, auth, {"root_ca_certificate": str(tls_dir / "ca.pem")}, timeout=1.0).close()  # no certificate
         stranger = make_tls(tmp_path / "stranger").client_config()
         with pytest.raises(zenoh.ZError):  # a certificate from another CA
-            client_session(endpoint, auth, {**stranger, "root_ca_certificate": str(tls_dir / "ca.pem")}).close()
+            client_session(endpoint, auth, {**stranger, "root_ca_certificate": str(tls_dir / "ca.pem")}, timeout=1.0).close()
         with pytest.raises(zenoh.ZError):  # and no TLS at all
-            client_session(endpoint.replace("tls/", "tcp/"), auth).close()
+            client_session(endpoint.replace("tls/", "tcp/"), auth, timeout=1.0).close()
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
     assert stat.S_IMODE(os.stat(tmp_path / "tls" / "client.key").st_mode) == 0o600
