@@ -38,14 +38,16 @@ def wait_for_run(run_dir, launcher, timeout=60.0) -> dict:
 
 
 def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
-    overrides = ["--set", "scenario.duration=120.0"]  # 600 steps: the flood lands mid-run
+    # 1200 steps (~8 s in lockstep here): the whole flood lands mid-run, with a margin for a
+    # slow machine; the reference is computed first, so it does not compete with the fleet
+    overrides = ["--set", "scenario.duration=240.0"]
+    scenario, _, reference = reference_run("paper-c-chain5", ("scenario.duration=240.0",))
+    ids = [r.id for r in scenario.robots]
     launcher = start_fleet(tmp_path, "paper-c-chain5", *overrides)
     sent: dict[str, int] = {}
     try:
         info = wait_for_run(tmp_path, launcher)
         keys = Keys(info["run"])
-        scenario, _, _ = reference_run("paper-c-chain5", ("scenario.duration=120.0",))
-        ids = [r.id for r in scenario.robots]
         # a faulty or compromised peer: each key flooded with the credentials allowed to put on it
         sessions = {user: session_as(tmp_path, user, info["router"]) for user in ["world", "observer", *(f"robot-{r}" for r in ids)]}
         try:
@@ -86,7 +88,6 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
     summary = summary_of(tmp_path)
     assert summary["complete"] and not any(p["failed"] for p in summary["processes"].values())
     assert all(p["exit"] == "exit code 0" for name, p in summary["processes"].items() if name != "router")
-    _, _, reference = reference_run("paper-c-chain5", ("scenario.duration=120.0",))
     for rid, robot in reference["robots"].items():
         assert summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid  # nothing bad reached a controller
     rejected = summary["rejected_messages"]
