@@ -145,9 +145,7 @@ def _piece(args, scenario) -> int:
 
             run_router(listen=args.listen, log=log, config=args.config)
             return 0
-        import zenoh
-
-        from protocol.bus import CONNECT_TIMEOUT_S, client_session
+        from protocol.bus import CONNECT_TIMEOUT_S, ConnectError, client_session
         from protocol.keys import Keys
 
         from launch.security import read_credentials
@@ -160,7 +158,7 @@ def _piece(args, scenario) -> int:
                    "connect_private_key": str(args.tls / "client.key"), "enable_mtls": True}
         try:
             session = client_session(args.connect, auth, tls)
-        except zenoh.ZError as error:
+        except ConnectError as error:
             log.error("cannot reach the router at %s within %.0f s (a wrong password or certificate looks the same): %s",
                       args.connect, CONNECT_TIMEOUT_S, error)
             return 1

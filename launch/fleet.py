@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 from launch.runner import RunRecord
 from launch.scenario import Scenario
@@ -55,7 +54,7 @@ class BusRecord:
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)
 
-    def subscribe(self, session: zenoh.Session) -> None:
+    def subscribe(self, session) -> None:
         for key in (self.keys.clock, self.keys.all_poses, self.keys.all_robots("telemetry")):
             self.inbox.subscribe(session, key)
 
@@ -116,10 +115,10 @@ class BusRecord:
         if self.clock is not None and self.clock.phase == "done":
             return self.scenario.steps
         seen = np.isfinite(self.poses).all(axis=(1, 2))
-        return int(np.argmin(seen)) - 1 if not seen.all() else self.scenario.steps
+        return max(int(np.argmin(seen)) - 1, 0) if not seen.all() else self.scenario.steps
 
     def run_record(self) -> RunRecord:
-        ran = max(self.steps_run(), 0)
+        ran = self.steps_run()
         record = RunRecord(robot_ids=self.ids, poses=self.poses[:ran + 1], inputs=self.applied[:ran])
         record.modes, record.costs, record.solve_ms = self.modes[:ran], self.costs[:ran], self.solve_ms[:ran]
         if self.started_at is not None:
@@ -232,8 +231,9 @@ def _teardown(supervisor: Supervisor, *, router: bool = True) -> None:
 
 
 def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:
-    ran = max(bus.steps_run(), 0)
-    summary = build_summary(scenario, bus.run_record(), mode=mode)
+    record = bus.run_record()
+    ran = record.steps
+    summary = build_summary(scenario, record, mode=mode)
     summary["steps_planned"] = scenario.steps
     summary["run"] = run_id
     summary["complete"] = bus.complete()

@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import time
 
-import zenoh
-
-from protocol.bus import zenoh_config
+from protocol.bus import router_session
 
 
 def run_router(*, listen: list[str], log, config: str | None = None) -> None:
     """Serve until SIGINT/SIGTERM (protocol.process.Stop). `config`: a json5 router configuration
     (authentication, access control) to which the listen endpoints are added."""
-    with zenoh.open(zenoh_config(mode="router", listen=listen, base=config)):
+    with router_session(listen, config):
         log.info("router listening on %s", ", ".join(listen))
         print(f"router listening on {', '.join(listen)}", flush=True)
         while True:

@@ -90,9 +90,9 @@ class Supervisor:
             )
         child = Child(name, process, log_path, args=list(args))
         self.children.append(child)
-        pids = self.run_dir / "pids.json"  # replaced whole, so a reader never sees half of it
-        pids.with_suffix(".tmp").write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
-        pids.with_suffix(".tmp").replace(pids)
+        pids, partial = self.run_dir / "pids.json", self.run_dir / "pids.tmp"  # replaced whole: never read half-written
+        partial.write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
+        partial.replace(pids)
         return child
 
     def poll(self, child: Child) -> int | None:

@@ -41,6 +41,8 @@ def zenoh_config(*, mode: str, connect: list[str] | tuple[str, ...] = (), listen
     return config
 
 
+ConnectError = zenoh.ZError  # what client_session raises when it cannot connect in time
+
 CONNECT_TIMEOUT_S = 10.0  # a client keeps trying this long: the router may start after it, or be busy
 
 
@@ -53,6 +55,12 @@ def client_session(connect: str, auth: tuple[str, str] | None = None, tls: dict 
     config.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))
     config.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}))
     return zenoh.open(config)
+
+
+def router_session(listen: list[str], base: str | None = None) -> zenoh.Session:
+    """A Zenoh router (a session in router mode) listening on `listen`; `base`: a json5
+    configuration (authentication, access control) to which the endpoints are added."""
+    return zenoh.open(zenoh_config(mode="router", listen=listen, base=base))
 
 
 class Rejections:

@@ -102,47 +102,44 @@ def test_realtime_chain_at_dt_0_1_has_no_late_commands(realtime_run):
     assert all(n == 0 for n in realtime_run["late_commands"].values()), realtime_run["late_commands"]
 
 
-@pytest.mark.parametrize("started", ["router", "agent-5", "world"])
-def test_ctrl_c_while_the_fleet_starts_stops_it_cleanly(tmp_path, started):
-    # the stop lands while children are still importing or in the start-up handshake (just
-    # after the launcher started `started`): the launcher ends without a traceback anywhere
-    # and leaves no process behind
-    command = [*FLEET, "run", str(scenario_path("paper-c-chain5")), "--run-dir", str(tmp_path), "--quiet", "--mode", "realtime"]
+def ctrl_c_realtime_chain(run_dir, ready, poll: float) -> tuple[int, str]:
+    """Start paper-c-chain5 in real time, SIGINT the launcher once ready() holds (checked every
+    `poll` s), and return its (exit code, stderr); checks by PID that nothing is left."""
+    command = [*FLEET, "run", str(scenario_path("paper-c-chain5")), "--run-dir", str(run_dir), "--quiet", "--mode", "realtime"]
     launcher = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         start = time.monotonic()
-        while started not in child_pids(tmp_path):
+        while not ready(time.monotonic() - start):
             assert launcher.poll() is None, launcher.communicate()
             assert time.monotonic() - start < 60
-            time.sleep(0.01)
+            time.sleep(poll)
         launcher.send_signal(signal.SIGINT)
         _, err = launcher.communicate(timeout=30)
     finally:
         if launcher.poll() is None:
             launcher.kill()
-        assert_none_left(tmp_path)
-    assert launcher.returncode == 130, err[-2000:]
+        assert_none_left(run_dir)
+    return launcher.returncode, err
+
+
+@pytest.mark.parametrize("started", ["router", "agent-5", "world"])
+def test_ctrl_c_while_the_fleet_starts_stops_it_cleanly(tmp_path, started):
+    # the stop lands while children are still importing or in the start-up handshake (just
+    # after the launcher started `started`): the launcher ends without a traceback anywhere
+    # and leaves no process behind
+    rc, err = ctrl_c_realtime_chain(tmp_path, lambda elapsed: started in child_pids(tmp_path), poll=0.01)
+    assert rc == 130, err[-2000:]
     logs = [err] + [log.read_text() for log in tmp_path.glob("*.log")]
     assert not any("Traceback" in text for text in logs), [t[-1500:] for t in logs if "Traceback" in t]
     assert "stopped by SIGINT" in err
 
 
 def test_ctrl_c_stops_everything_and_keeps_the_recording(tmp_path):
-    command = [*FLEET, "run", str(scenario_path("paper-c-chain5")), "--run-dir", str(tmp_path), "--quiet", "--mode", "realtime"]
-    launcher = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        start = time.monotonic()
-        while not (tmp_path / "run.rrd").exists() or time.monotonic() - start < 6.0:  # mid-run: ~6 s in
-            assert launcher.poll() is None, launcher.communicate()
-            assert time.monotonic() - start < 60
-            time.sleep(0.2)
-        launcher.send_signal(signal.SIGINT)
-        _, err = launcher.communicate(timeout=30)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-        assert_none_left(tmp_path)
-    assert launcher.returncode == 130, err[-2000:]  # stopped by SIGINT
+    def mid_run(elapsed: float) -> bool:  # ~6 s in, the recording under way
+        return (tmp_path / "run.rrd").exists() and elapsed >= 6.0
+
+    rc, err = ctrl_c_realtime_chain(tmp_path, mid_run, poll=0.2)
+    assert rc == 130, err[-2000:]  # stopped by SIGINT
     assert_recording_closed(tmp_path)
     frame = read_recording(tmp_path / "run.rrd", free_port())
     assert len(frame["/map/robots/heading:Arrows2D:origins"].dropna()) > 5
