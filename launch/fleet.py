@@ -278,7 +278,8 @@ def _json_default(value):
 class Watch:
     """Follows the run: progress, and what to do when a child ends before the world's "done".
 
-    - the world or the router ends: the run is over (failed);
+    - the world or the router ends: the run is over (failed), unless the world exited 0 and
+      its "done" arrives within WORLD_DONE_GRACE (the launcher's inbox can lag behind);
     - any process ended by SIGINT/SIGTERM (protocol.process.STOP_EXIT_CODES) that the launcher
       did not stop: an operator stopped a piece of the fleet, so the whole fleet stops;
     - an agent dies otherwise (killed, crashed): it is restarted if the scenario says
@@ -287,6 +288,8 @@ class Watch:
       the world stops the run);
     - the recorder dies: reported; the run goes on (the recording is cut short).
     """
+
+    WORLD_DONE_GRACE = 5.0  # s: how long the world's "done" may trail its exit code 0
 
     def __init__(self, scenario: Scenario, supervisor: Supervisor, bus: BusRecord, *, mode: str, quiet: bool):
         self.scenario, self.supervisor, self.bus, self.mode, self.quiet = scenario, supervisor, bus, mode, quiet
@@ -301,7 +304,11 @@ class Watch:
             self.bus.pump(0.05)
             verdict = self._check_children(world)
             if verdict is not None:
-                self.bus.pump(0.1)
+                # the child's last messages may still be on their way: a world that exited 0
+                # published "done" first, and a busy launcher can be behind by a second or more
+                drain_until = time.monotonic() + (self.WORLD_DONE_GRACE if world.returncode == 0 else 0.1)
+                while not self.bus.done and time.monotonic() < drain_until:
+                    self.bus.pump(0.05)
                 if not self.bus.done:
                     return verdict
             now = time.monotonic()
@@ -320,8 +327,11 @@ class Watch:
             if code is None or child.pid in self._handled or child.replaced:
                 continue
             self._handled.add(child.pid)
+            if code == 0 and child is not world and child.name != "router":
+                continue  # it saw the world's "done" before the launcher did
             what = f"{child.name} (pid {child.pid}) {child.describe_exit()}"
-            print(f"\n{what}; log: {child.log_path}", file=sys.stderr)
+            if code != 0:  # (a world that exited 0 is a failure only if its "done" never comes)
+                print(f"\n{what}; log: {child.log_path}", file=sys.stderr)
             if child is world or child.name == "router":
                 # the agents notice by themselves (the world's token vanishes): let them exit first
                 self.supervisor.wait([c for c in self.supervisor.children if c.name.startswith("agent-")], timeout=1.5)

@@ -148,3 +148,61 @@ def test_ctrl_c_stops_everything_and_keeps_the_recording(tmp_path):
     # the summary covers the steps that were run, with finite errors at the last one
     assert 0 < summary["steps"] < summary["steps_planned"] == 300
     assert all(math.isfinite(v) for v in summary["robots"]["5"]["final_error"].values())
+
+
+class _Child:
+    def __init__(self, name: str, returncode: int | None):
+        self.name, self.pid, self.returncode = name, {"world": 101, "agent-2": 102}[name], returncode
+        self.replaced = self.stop_requested = False
+        self.log_path = f"{name}.log"
+
+    def describe_exit(self) -> str:
+        return f"exit code {self.returncode}"
+
+
+class _Supervisor:
+    def __init__(self, children):
+        self.children = children
+
+    def poll(self, child):
+        return child.returncode
+
+    def wait(self, children, timeout):
+        return True
+
+
+class _LateBus:
+    """A launcher's view of the bus that is `lag` seconds behind: "done" comes that late."""
+
+    def __init__(self, lag: float | None):
+        self.lag, self.started, self.clock, self.progress = lag, time.monotonic(), None, 0
+
+    @property
+    def done(self) -> bool:
+        return self.clock is not None
+
+    def pump(self, timeout: float) -> None:
+        time.sleep(timeout)
+        if self.lag is not None and time.monotonic() - self.started >= self.lag:
+            self.clock = type("Clock", (), {"phase": "done", "detail": ""})()
+
+
+@pytest.mark.parametrize("lag", [0.0, 1.0])
+def test_a_world_that_exited_0_is_not_a_failure_while_its_done_is_on_the_way(lag):
+    from launch.fleet import Watch
+    from launch.scenario import load
+
+    world = _Child("world", 0)
+    watch = Watch(load(scenario_path("paper-c-chain5"), []), _Supervisor([world, _Child("agent-2", 0)]), _LateBus(lag),
+                  mode="lockstep", quiet=True)
+    assert watch.run(world) == "done"
+
+
+def test_a_world_that_exited_0_without_done_is_a_failure_after_the_grace(monkeypatch):
+    from launch.fleet import Watch
+    from launch.scenario import load
+
+    monkeypatch.setattr(Watch, "WORLD_DONE_GRACE", 0.3)
+    world = _Child("world", 0)
+    watch = Watch(load(scenario_path("paper-c-chain5"), []), _Supervisor([world]), _LateBus(None), mode="lockstep", quiet=True)
+    assert watch.run(world) == "failed: world (pid 101) exit code 0"
