@@ -1,22 +1,22 @@
 """`fleet agent --robot ID`: one robot in its own OS process, wired to Zenoh.
 
 Per step k (the Algorithm's step, see agents/dualmode.py):
-  receive pose q_j(k) from the world        -> publish state q_j(k) for j's followers (1a)
-  receive the leader's state q_i(k) and its plan u_hat_i(.; k) (sent at k-1; zeros at k = 0)
-  decide with the robot's controller        -> publish cmd u_j(k) to the world,
-                                               plan u_hat_j(.; k+1) to j's followers (2d),
-                                               telemetry (mode, J*, solve time, errors, ...)
+  receive Pose(k) from the world: q_j(k) and the leader's q_i(k), measured (step 1a)
+  have the leader's plan u_hat_i(.; k), from the Decision it sent during k-1 (zeros at k = 0)
+  decide with the robot's controller         -> publish one Decision: u_j(k) for the world,
+                                                u_hat_j(.; k+1) for j's followers (2d), and
+                                                telemetry (mode, J*, solve time, errors, ...)
 Only what arrives over Zenoh is used. Lockstep waits for every input of step k, so a run is
-deterministic.
+deterministic. In lockstep the leader's Decision of step k-1 reaches the follower before the
+world's Pose(k) (the world waits for it), so a step costs the robot one wake-up.
 
-Real time: the robot waits for its leader at most `wait` seconds (wall) after its own pose.
-Then it uses the last plan it has, shifted to step k with its last input held as the tail
-(the leader's terminal input cannot be computed here), and the leader's state predicted from
-its last state along that plan: telemetry says leader_plan "shifted", leader_state
-"predicted". After H such steps in a row the last plan is used up: the robot is in degraded
-mode (leader_plan "lost"), following a virtual leader that dead-reckons on the last input it
-knew, until its leader's messages come back. Messages older than `max_age` (three control
-periods) when they are handled are rejected as "stale", never applied.
+Real time: the robot waits for its leader's plan at most `wait` seconds (wall) after its own
+pose. Then it uses the last plan it has, shifted to step k with its last input held as the
+tail (the leader's terminal input cannot be computed here): leader_plan "shifted". After H
+such steps in a row the last plan is used up: the robot is in degraded mode (leader_plan
+"lost"), holding the last input it knew while it keeps measuring its leader, until its
+leader's plans come back. Messages older than `max_age` (three control periods) when they
+are handled are rejected as "stale", never applied.
 
 The world's liveliness token is watched: when it vanishes (world killed, or the router gone)
 the robot stops commanding and exits with an error within a few milliseconds.
@@ -34,12 +34,11 @@ from agents.geometry import formation_errors
 from agents.plans import initial_plan
 from agents.types import Observation
 from launch.controllers import build_controller
-from launch.scenario import LINK_FAMILIES, Scenario
-from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyPublisher, Inbox, Rejections
+from launch.scenario import Scenario
+from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections
 from protocol.keys import WORLD, Keys
-from protocol.messages import Cmd, MessageError, Plan, State, Telemetry, decode, encode, now_ns
+from protocol.messages import Decision, MessageError, Pose, decode, encode, now_ns
 from protocol.process import instance_id
-from world.model import rollout_poses
 
 
 class AgentAbort(RuntimeError):
@@ -64,8 +63,7 @@ class Agent:
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)
         self.k = 0  # the step this robot acts on next
-        self.poses: dict[int, tuple] = {}
-        self.leader_states: dict[int, np.ndarray] = {}
+        self.poses: dict[int, Pose] = {}
         self.leader_plans: dict[int, np.ndarray] = {}  # by the first step a plan covers
         self.finished: str | None = None  # "done" or "abort: ..."
         self.world_vanished_at: float | None = None
@@ -73,6 +71,7 @@ class Agent:
         self.controller_cpu_s = 0.0
         self.stalls = {s.step: s.seconds for s in scenario.faults.stalls if s.robot == robot_id}
         self._pose_seen_at: float | None = None
+        self._links: dict[str, FaultyLink] = {}
 
     # ------------------------------------------------------------ bus
     def _declare(self):
@@ -81,17 +80,14 @@ class Agent:
         self.inbox.subscribe(self.session, keys.clock)
         self.inbox.watch_liveliness(self.session, keys.alive_role("world"))
         if self.leader:
-            self.inbox.subscribe(self.session, keys.robot(self.leader, "state"))
-            self.inbox.subscribe(self.session, keys.robot(self.leader, "plan"))
-        block = zenoh.CongestionControl.BLOCK
+            self.inbox.subscribe(self.session, keys.decision(self.leader))
+        self.pub = self.session.declare_publisher(keys.decision(rid), congestion_control=zenoh.CongestionControl.BLOCK)
         faults = self.scenario.faults
-        rng = np.random.default_rng([faults.seed, *map(ord, rid)])
-        delay_line = DelayLine() if any(faults.link(f) and faults.link(f).delay for f in LINK_FAMILIES) else None
-        self.pub = {}
-        for family in ("state", "plan", "cmd", "telemetry"):
-            publisher = self.session.declare_publisher(keys.robot(rid, family), congestion_control=block)
-            link = faults.link(family)
-            self.pub[family] = publisher if link is None else FaultyPublisher(publisher, link, rng, delay_line)
+        links = {f: faults.link(f) for f in ("pose", "plan") if faults.link(f)}
+        if links:
+            rng = np.random.default_rng([faults.seed, *map(ord, rid)])
+            delay_line = DelayLine() if any(link.delay for link in links.values()) else None
+            self._links = {f: FaultyLink(link, rng, self.inbox, delay_line) for f, link in links.items()}
 
     def _handle(self, item) -> None:
         key, payload, _ = item
@@ -109,17 +105,20 @@ class Agent:
                 if clock.phase in ("done", "abort"):
                     self.finished = clock.phase if clock.phase == "done" else f"abort: {clock.detail}"
             elif family == "pose" and subject == self.robot_id:
+                if "pose" in self._links and not self._links["pose"].admit(item):
+                    return
                 pose = self._fresh(decode(payload, expect="pose", subject=subject))
+                if self.leader and self.leader not in pose.measured:
+                    raise MessageError("value", f"a pose of step {pose.k} without the leader's measured pose")
                 self._check_pose_step(pose)
-                self.poses[pose.k] = pose.pose
-            elif family == "state" and subject == self.leader:
-                state = self._fresh(decode(payload, expect="state", subject=subject))
-                self._check_step(state.k, state.k >= self.k and state.k not in self.leader_states)
-                self.leader_states[state.k] = np.array(state.pose)
-            elif family == "plan" and subject == self.leader:
-                plan = self._fresh(decode(payload, expect="plan", subject=subject, plan_length=self.leader_plan_length))
-                self._check_step(plan.k, plan.k >= self.k and plan.k not in self.leader_plans)
-                self.leader_plans[plan.k] = np.array(plan.plan)
+                self.poses[pose.k] = pose
+            elif family == "decision" and subject == self.leader:
+                if "plan" in self._links and not self._links["plan"].admit(item):
+                    return
+                decision = self._fresh(decode(payload, expect="decision", subject=subject, rows=self.leader_plan_length))
+                k = decision.k + 1  # the plan's first step
+                self._check_step(k, k >= self.k and k not in self.leader_plans)
+                self.leader_plans[k] = decision.plan
         except MessageError as error:
             self.rejections.add(error, key)
 
@@ -159,7 +158,7 @@ class Agent:
     def _loop(self) -> str:
         last_progress = time.monotonic()
         while True:
-            item = self.inbox.get(0.05 if self.poses else 0.5)
+            item = self.inbox.get(self._timeout())
             while item is not None:
                 self._handle(item)
                 item = self.inbox.get(0)
@@ -172,6 +171,17 @@ class Agent:
             elif time.monotonic() - last_progress > self.timeout:
                 raise AgentAbort(f"no progress at step {self.k} for {self.timeout:.0f} s")
 
+    def _timeout(self) -> float:
+        """How long to wait for the next message: until the real-time wait for the leader runs
+        out, or the world-loss grace, else long (a message or a stop ends the wait)."""
+        now = time.monotonic()
+        waits = [1.0]
+        if self._pose_seen_at is not None and self.mode == "realtime":
+            waits.append(self._pose_seen_at + self.wait - now)
+        if self.world_vanished_at is not None:
+            waits.append(self.world_vanished_at + self.WORLD_GRACE - now)
+        return max(0.0, min(waits))
+
     def _try_step(self) -> bool:
         if self.k not in self.poses:
             newer = [k for k in self.poses if k > self.k]
@@ -181,90 +191,73 @@ class Agent:
             self._pose_seen_at = None
         if self.k >= self.scenario.steps:
             return False  # the world's final pose: nothing to decide
-        k, q_j = self.k, np.array(self.poses[self.k])
+        k, pose = self.k, self.poses[self.k]
         if self._pose_seen_at is None:
             self._pose_seen_at = time.monotonic()
-            self.pub["state"].put(encode(State(k=k, t=k * self.scenario.dt, sender=self.robot_id, stamp_ns=now_ns(), pose=tuple(q_j))))
-        leader_pose, leader_plan, plan_source, state_source = self._leader_inputs(k)
-        if self.leader and leader_pose is None:
+        leader_pose = np.array(pose.measured[self.leader]) if self.leader else None
+        leader_plan, plan_source = self._leader_plan(k)
+        if self.leader and leader_plan is None:
             newer = [s for s in self.poses if s > k]
-            overdue = self._pose_seen_at is not None and time.monotonic() - self._pose_seen_at > self.wait
+            overdue = time.monotonic() - self._pose_seen_at > self.wait
             if self.mode == "realtime" and newer and overdue:  # this step cannot complete: move on to the newest pose
                 self.k, self._pose_seen_at = max(newer), None
             return False  # still waiting for the leader
         if k in self.stalls:
             time.sleep(self.stalls.pop(k))  # test double: a control loop that hangs inside a step
+        q_j = np.array(pose.pose)
         started, cpu0 = time.perf_counter(), time.process_time()
         obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan)
         decision = self.controller.step(obs)
         step_ms = (time.perf_counter() - started) * 1e3
         self.controller_cpu_s += time.process_time() - cpu0
-        self._publish(k, q_j, obs, decision, plan_source, state_source, step_ms)
+        self._publish(k, q_j, obs, decision, plan_source, step_ms)
         self.k += 1
         self._pose_seen_at = None
-        for store in (self.poses, self.leader_states, self.leader_plans):  # keep the newest of each: it may be all we get
-            for old in [s for s in store if s < self.k - 1 and s != max(store)]:
-                del store[old]
+        self._forget_before(self.k - 1)
         return True
 
-    def _leader_inputs(self, k: int):
-        """(q_i(k), u_hat_i(.; k), plan source, state source), or (None, ...) to keep waiting."""
+    def _forget_before(self, k: int) -> None:
+        """Drop what is older than step k, keeping the newest plan: it may be all there is."""
+        for old in [s for s in self.poses if s < k]:
+            del self.poses[old]
+        newest = max(self.leader_plans, default=None)
+        for old in [s for s in self.leader_plans if s < k and s != newest]:
+            del self.leader_plans[old]
+
+    def _leader_plan(self, k: int) -> tuple[np.ndarray | None, str]:
+        """(u_hat_i(.; k), its source), or (None, "") to keep waiting."""
         if not self.leader:
-            return None, None, "none", "none"
-        plan = initial_plan(self.leader_plan_length) if k == 0 else self.leader_plans.get(k)
-        state = self.leader_states.get(k)
-        if plan is not None and state is not None:
+            return None, "none"
+        if k == 0:
+            return initial_plan(self.leader_plan_length), "zeros"
+        plan = self.leader_plans.get(k)
+        if plan is not None:
             self.shifted_in_a_row = 0
-            return state, plan, "zeros" if k == 0 else "received", "received"
+            return plan, "received"
         overdue = self.mode == "realtime" and time.monotonic() - self._pose_seen_at > self.wait
         if not overdue:
-            return None, None, "", ""
-        plan_source, state_source = "received", "received"
-        if plan is None:
-            plan = self._shifted_plan(k)
-            self.shifted_in_a_row += 1
-            plan_source = "shifted" if self.shifted_in_a_row <= self.leader_plan_length else "lost"
-        else:
-            self.shifted_in_a_row = 0
-        if state is None:
-            state, state_source = self._predicted_state(k), "predicted"
-        if plan is None or state is None:
-            return None, None, "", ""
-        return state, plan, plan_source, state_source
+            return None, ""
+        self.shifted_in_a_row += 1
+        return self._shifted_plan(k), "shifted" if self.shifted_in_a_row <= self.leader_plan_length else "lost"
 
-    def _last(self, store: dict, k: int):
-        older = [s for s in store if s < k]
-        return (max(older), store[max(older)]) if older else (None, None)
-
-    def _shifted_plan(self, k: int) -> np.ndarray | None:
+    def _shifted_plan(self, k: int) -> np.ndarray:
         """The last plan advanced to step k, its last input held; zeros before any plan."""
-        start, plan = self._last(self.leader_plans, k)
-        if plan is None:
+        older = [s for s in self.leader_plans if s < k]
+        if not older:
             return initial_plan(self.leader_plan_length)
+        start = max(older)
+        plan = self.leader_plans[start]
         shift = min(k - start, len(plan))
         return np.vstack([plan[shift:], np.repeat(plan[-1:], shift, axis=0)])
 
-    def _predicted_state(self, k: int) -> np.ndarray | None:
-        """The leader's last state rolled forward to step k along the plan it had for that step."""
-        start, state = self._last(self.leader_states, k)
-        if state is None:
-            return None
-        inputs = self.leader_plans[start] if start in self.leader_plans else self._shifted_plan(start)
-        steps = k - start
-        inputs = np.vstack([inputs, np.repeat(inputs[-1:], max(0, steps - len(inputs)), axis=0)])[:steps]
-        return rollout_poses(state, inputs, self.scenario.dt)[-1]
-
-    def _publish(self, k, q_j, obs, decision, plan_source, state_source, step_ms) -> None:
-        rid, t = self.robot_id, k * self.scenario.dt
-        self.pub["cmd"].put(encode(Cmd(k=k, t=t, sender=rid, stamp_ns=now_ns(), u=tuple(map(float, decision.u)))))
-        plan = tuple(tuple(map(float, u)) for u in decision.plan)
-        self.pub["plan"].put(encode(Plan(k=k + 1, t=t, sender=rid, stamp_ns=now_ns(), plan=plan)))
+    def _publish(self, k, q_j, obs, decision, plan_source, step_ms) -> None:
         errors = None
         if self.leader:
             errors = formation_errors(obs.leader_pose, q_j, self.robot.setpoint.cartesian, self.robot.setpoint.polar)
-        telemetry = Telemetry(
-            k=k, t=t, sender=rid, stamp_ns=now_ns(), mode=decision.mode, cost=decision.cost, solve_ms=decision.solve_ms,
-            status=decision.status[:256], errors=errors, leader_plan=plan_source, leader_state=state_source,
-            step_ms=step_ms, cpu_s=time.process_time(), rejected=self.rejections.nonzero(),
+        message = Decision(
+            k=k, t=k * self.scenario.dt, sender=self.robot_id, stamp_ns=now_ns(), u=tuple(map(float, decision.u)),
+            plan=decision.plan, mode=decision.mode, cost=decision.cost, solve_ms=decision.solve_ms,
+            status=decision.status[:256], errors=errors, leader_plan=plan_source, step_ms=step_ms, cpu_s=time.process_time(),
+            rejected=self.rejections.nonzero(),
         )
-        self.pub["telemetry"].put(encode(telemetry))
+        self.pub.put(encode(message))

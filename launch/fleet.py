@@ -25,7 +25,7 @@ from launch.security import make_security, read_credentials
 from launch.tls import make_tls
 from launch.summary import build_summary, format_summary
 from launch.supervisor import Supervisor, free_port, wait_for_port
-from protocol.bus import Inbox, Rejections, client_session, decode_observed
+from protocol.bus import Rejections, Tap, client_session, decode_observed
 from protocol.keys import Keys
 from protocol.messages import MessageError
 from protocol.process import STOP_EXIT_CODES, Stop, install_stop_handlers, process_logger
@@ -33,7 +33,7 @@ from protocol.process import STOP_EXIT_CODES, Stop, install_stop_handlers, proce
 
 class BusRecord:
     """Rebuilds the run from what the world and the robots published: poses and the applied
-    commands from the world's pose messages, modes, J* and solve times from telemetry."""
+    commands from the world's Poses, modes, J* and solve times from the robots' Decisions."""
 
     def __init__(self, scenario: Scenario, keys: Keys, log):
         self.scenario, self.keys = scenario, keys
@@ -52,21 +52,24 @@ class BusRecord:
         self.progress_at: float | None = None  # and when
         self.started_at = self.finished_at = None
         self.rejections = Rejections(log)
-        self.inbox = Inbox(self.rejections)
+        self.tap = Tap(self.rejections)
+        self.rows = {"poses": N, **{rid: scenario.plan_length(rid) for rid in self.ids}}
 
     def subscribe(self, session) -> None:
-        for key in (self.keys.clock, self.keys.all_poses, self.keys.all_robots("telemetry")):
-            self.inbox.subscribe(session, key)
+        for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
+            self.tap.subscribe(session, key)
 
-    def pump(self, timeout: float) -> None:
-        item = self.inbox.get(timeout)
-        while item is not None:
-            self._handle(*item)
-            item = self.inbox.get(0)
+    def pump(self, wait: float) -> None:
+        """Wait `wait` seconds, then take what has arrived (the launcher is an observer: it reads
+        the bus in batches, off the fleet's critical path)."""
+        if wait > 0:
+            time.sleep(wait)
+        for key, payload in self.tap.drain():
+            self._handle(key, payload)
 
-    def _handle(self, key, payload, recv_ns) -> None:
+    def _handle(self, key, payload) -> None:
         try:
-            observed = decode_observed(self.keys, self.ids, key, payload)
+            observed = decode_observed(self.keys, self.ids, key, payload, self.rows)
         except MessageError as error:
             self.rejections.add(error, key)
             return
@@ -80,14 +83,13 @@ class BusRecord:
                 self.started_at = time.monotonic()
             elif message.phase in ("done", "abort"):
                 self.finished_at = time.monotonic()
-        elif family == "pose" and 0 <= message.k <= K:
-            n = self.ids.index(subject)
+        elif family == "poses" and 0 <= message.k <= K:
             if message.k > self.progress:
                 self.progress, self.progress_at = message.k, time.monotonic()
-            self.poses[message.k, n] = message.pose
-            if message.k > 0 and message.u_applied is not None:
-                self.applied[message.k - 1, n] = message.u_applied
-        elif family == "telemetry" and 0 <= message.k < K:
+            self.poses[message.k] = message.poses
+            if message.k > 0 and message.applied is not None:
+                self.applied[message.k - 1] = message.applied
+        elif family == "decision" and 0 <= message.k < K:
             n = self.ids.index(subject)
             self.modes[message.k][n] = message.mode
             self.costs[message.k][n] = message.cost

@@ -59,14 +59,16 @@ class RobotConfig:
     sbc: SBCParams | None
 
 
-LINK_FAMILIES = ("pose", "state", "plan", "cmd", "telemetry")
+# the links of the control loop a fault can be injected on: "pose" (world -> robot), "plan" (a
+# leader's decisions as its followers receive them), "cmd" (decisions as the world receives them)
+LINK_FAMILIES = ("pose", "plan", "cmd")
 RESTART_POLICIES = ("never", "on-failure")
 
 
 @dataclass(frozen=True)
 class Link:
-    """Fault injection on one key family: each message is dropped with probability `drop`,
-    else delivered `delay` seconds late (applied by the publisher, seeded)."""
+    """Fault injection on one link family: each message is dropped with probability `drop`,
+    else delivered `delay` seconds late (applied by the receiver, seeded)."""
 
     drop: float = 0.0
     delay: float = 0.0
@@ -400,7 +402,7 @@ def _faults(raw: Any, ids: set[str]) -> Faults:
     for family, spec in _table(table.get("links", {}), "faults.links").items():
         where = f"faults.links.{family}"
         if family not in LINK_FAMILIES:
-            raise ScenarioError(where, f"unknown key family (expected one of: {', '.join(LINK_FAMILIES)})")
+            raise ScenarioError(where, f"unknown link (expected one of: {', '.join(LINK_FAMILIES)})")
         spec = _table(spec, where)
         _check_keys(spec, ("drop", "delay"), where)
         drop = _number(spec.get("drop", 0.0), f"{where}.drop")

@@ -1,9 +1,12 @@
-"""Thin Zenoh helpers shared by the processes: configurations, an inbox, rejection counting.
+"""Thin Zenoh helpers shared by the processes: configurations, sessions, an inbox for the hot
+path, a tap for observers, rejection counting, injected link faults.
 
-Traps this module avoids (measured on these machines, see README "Architecture"):
-- subscriber callbacks run on Zenoh's threads and a slow one delays every other subscriber:
-  `Inbox` callbacks only stash (key, payload, receive time) for the main loop;
-- payloads above `MAX_PAYLOAD` are counted and dropped in the callback, never copied;
+Traps this module avoids (measured on these machines, see README "Performance"):
+- a slow callback delays every other subscriber of its session: `Inbox` callbacks only stash
+  (key, payload, receive time) for the main loop, and observers (`Tap`) take no callback at all;
+- Zenoh runs a Python callback on a thread of its own per subscriber unless told otherwise
+  (one more wake-up per message): `Inbox` callbacks run on Zenoh's receiving thread;
+- payloads above `MAX_PAYLOAD` are counted and dropped unread, never copied;
 - multicast scouting is off; every session names its endpoints explicitly.
 """
 
@@ -90,8 +93,17 @@ APPEARED = object()  # Inbox payloads of liveliness events
 VANISHED = object()
 
 
+def _direct(callback):
+    """A subscriber callback that runs on Zenoh's receiving thread itself. Zenoh's default for a
+    Python callback is one Python thread per subscriber, fed by a channel: every message would
+    then cost one more thread wake-up (measured: README "Performance"). Callbacks given here
+    only stash what they receive, so running them in place is safe."""
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 class Inbox:
-    """Every subscription of a process feeds one queue; the main loop reads it."""
+    """Every subscription of a process feeds one queue; the main loop reads it (the hot path of
+    the world and the agents: it wakes once per message, with no thread in between)."""
 
     def __init__(self, rejections: Rejections):
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -99,7 +111,12 @@ class Inbox:
         self._subscribers = []
 
     def subscribe(self, session: zenoh.Session, key: str) -> None:
-        self._subscribers.append(session.declare_subscriber(key, self._callback))
+        self._subscribers.append(session.declare_subscriber(key, _direct(self._callback)))
+
+    def unsubscribe_all(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self._subscribers.clear()
 
     def watch_liveliness(self, session: zenoh.Session, key: str) -> None:
         """Liveliness tokens under `key`: items (token key, APPEARED or VANISHED, time ns);
@@ -108,7 +125,7 @@ class Inbox:
             marker = APPEARED if sample.kind == zenoh.SampleKind.PUT else VANISHED
             self._queue.put((str(sample.key_expr), marker, time.time_ns()))
 
-        self._subscribers.append(session.liveliness().declare_subscriber(key, callback, history=True))
+        self._subscribers.append(session.liveliness().declare_subscriber(key, _direct(callback), history=True))
 
     def _callback(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -116,6 +133,10 @@ class Inbox:
             self._queue.put((key, None, time.time_ns()))  # counted by the main loop, never copied
             return
         self._queue.put((key, sample.payload.to_bytes(), time.time_ns()))
+
+    def put(self, item) -> None:
+        """Hand the main loop an item from elsewhere (a delayed message of a faulty link)."""
+        self._queue.put(item)
 
     def get(self, timeout: float | None):
         """(key, payload bytes or a liveliness marker, receive time ns), or None after `timeout`
@@ -132,18 +153,48 @@ class Inbox:
             self._rejections.add(MessageError("size", f"payload over {MAX_PAYLOAD} bytes, dropped unread"), item[0])
 
 
-def decode_observed(keys: Keys, robot_ids, key: str, payload: bytes, plan_lengths: dict[str, int] | None = None):
+class Tap:
+    """The subscriptions of an observer (launcher, recorder), off the critical path: Zenoh's
+    threads put samples into bounded FIFO channels without taking the GIL, and the observer
+    drains them when it is ready, many at a time (no wake-up per message; a busy observer
+    never holds a Zenoh thread waiting for the GIL). CAPACITY samples per subscription are
+    minutes of a 64-robot fleet: beyond that the channel would block Zenoh's thread."""
+
+    CAPACITY = 1 << 18
+
+    def __init__(self, rejections: Rejections):
+        self._rejections = rejections
+        self._subscribers = []
+
+    def subscribe(self, session: zenoh.Session, key: str) -> None:
+        self._subscribers.append(session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.CAPACITY)))
+
+    def drain(self, limit: int = 100_000):
+        """Everything received so far: (key, payload bytes) in arrival order per subscription;
+        oversized payloads are counted as rejected ("size") and skipped, never copied."""
+        for subscriber in self._subscribers:
+            for _ in range(limit):
+                sample = subscriber.try_recv()
+                if sample is None:
+                    break
+                key = str(sample.key_expr)
+                if len(sample.payload) > MAX_PAYLOAD:
+                    self._rejections.add(MessageError("size", f"payload over {MAX_PAYLOAD} bytes, dropped unread"), key)
+                    continue
+                yield key, sample.payload.to_bytes()
+
+
+def decode_observed(keys: Keys, robot_ids, key: str, payload: bytes, rows: dict[str, int]):
     """For observers of a whole run (launcher, recorder): (family, subject, message) of a data
     message on one of the run's keys about one of its robots, None for any other key; raises
-    MessageError for a bad message."""
+    MessageError for a bad message. rows: "poses" -> N, robot -> its plan length."""
     parsed = keys.parse(key)
     if parsed is None:
         return None
     family, subject = parsed
-    if family != "clock" and subject not in robot_ids:
+    if family in ("pose", "decision") and subject not in robot_ids:
         return None
-    length = plan_lengths.get(subject) if family == "plan" and plan_lengths else None
-    message: Message = decode(payload, expect=family, subject=subject, plan_length=length)
+    message: Message = decode(payload, expect=family, subject=subject, rows=rows.get(family if family == "poses" else subject))
     return family, subject, message
 
 
@@ -175,19 +226,28 @@ class DelayLine:
                 self.failed += 1
 
 
-class FaultyPublisher:
-    """A publisher with injected faults (scenario [faults.links.<family>]): drops each put with
-    probability `drop`, else delivers it `delay` seconds late. Counts what it dropped."""
+class Delayed(bytes):
+    """A payload that a faulty link held back and delivers now (it is not faulted again)."""
 
-    def __init__(self, publisher, link, rng, delay_line: DelayLine | None):
-        self._publisher, self._link, self._rng, self._delay_line = publisher, link, rng, delay_line
+
+class FaultyLink:
+    """Injected faults on one incoming link (scenario [faults.links.<family>]), applied by the
+    receiver to what it received: each message is dropped with probability `drop`, else
+    delivered `delay` seconds late (back into the inbox). Seeded; counts what it dropped."""
+
+    def __init__(self, link, rng, inbox: Inbox, delay_line: DelayLine | None):
+        self._link, self._rng, self._inbox, self._delay_line = link, rng, inbox, delay_line
         self.dropped = 0
 
-    def put(self, payload: bytes) -> None:
+    def admit(self, item) -> bool:
+        """True if the item is to be handled now."""
+        key, payload, _ = item
+        if type(payload) is Delayed:
+            return True
         if self._link.drop and self._rng.random() < self._link.drop:
             self.dropped += 1
-            return
+            return False
         if self._link.delay and self._delay_line is not None:
-            self._delay_line.later(self._link.delay, lambda: self._publisher.put(payload))
-            return
-        self._publisher.put(payload)
+            self._delay_line.later(self._link.delay, lambda: self._inbox.put((key, Delayed(payload), time.time_ns())))
+            return False
+        return True

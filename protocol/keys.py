@@ -1,15 +1,18 @@
 """Every key expression of a run, in one place.
 
-    fleet/<run>/world/pose/<robot>          world -> all     Pose, once per step
-    fleet/<run>/world/clock                 world -> all     Clock: start, every step, done/abort
-    fleet/<run>/robot/<robot>/state         robot -> its followers (and observers)   State
-    fleet/<run>/robot/<robot>/plan          robot -> its followers   Plan u_hat(.; k+1) (step 2d)
-    fleet/<run>/robot/<robot>/cmd           robot -> world   Cmd u(k)
-    fleet/<run>/robot/<robot>/telemetry     robot -> observers   Telemetry
+    fleet/<run>/world/pose/<robot>        world -> that robot      Pose: q_j(k) and its leader's q_i(k), once per step
+    fleet/<run>/world/poses               world -> observers       Poses: every robot's q(k), once per step
+    fleet/<run>/world/clock               world -> all             Clock: start, done, abort
+    fleet/<run>/robot/<robot>/decision    robot -> world, its followers, observers
+                                                                   Decision: u(k), plan u_hat(.; k+1) (step 2d), telemetry
     fleet/<run>/alive/<role>/<id>/<instance>   liveliness tokens (role: world, robot, recorder)
 
 `<run>` keeps runs that share a router apart; `<instance>` (random per process) keeps a
 duplicate process from masking a dead one.
+
+Messages per robot and step: the world puts 1 (its Pose) and 1/N (Poses); the robot receives
+its Pose and its leader's Decision and puts 1 Decision, which the router delivers to the
+world, the robot's followers, the recorder and the launcher.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from dataclasses import dataclass
 
 ROOT = "fleet"
 NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # run ids, robot ids and instance ids: one key chunk
-ROBOT_FAMILIES = ("state", "plan", "cmd", "telemetry")
+ROBOT_FAMILIES = ("decision",)
 WORLD = "world"
 
 
@@ -52,16 +55,15 @@ class Keys:
         return f"{self.prefix}/world/pose/{robot}"
 
     @property
-    def all_poses(self) -> str:
-        return f"{self.prefix}/world/pose/*"
+    def poses(self) -> str:
+        return f"{self.prefix}/world/poses"
 
-    def robot(self, robot: str, family: str) -> str:
-        assert family in ROBOT_FAMILIES, family
-        return f"{self.prefix}/robot/{robot}/{family}"
+    def decision(self, robot: str) -> str:
+        return f"{self.prefix}/robot/{robot}/decision"
 
-    def all_robots(self, family: str) -> str:
-        assert family in ROBOT_FAMILIES, family
-        return f"{self.prefix}/robot/*/{family}"
+    @property
+    def all_decisions(self) -> str:
+        return f"{self.prefix}/robot/*/decision"
 
     def alive(self, role: str, ident: str, instance: str) -> str:
         return f"{self.prefix}/alive/{role}/{ident}/{instance}"
@@ -69,15 +71,21 @@ class Keys:
     def alive_role(self, role: str) -> str:
         return f"{self.prefix}/alive/{role}/**"
 
+    @property
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/**"
+
     def parse(self, key: str) -> tuple[str, str] | None:
-        """(family, subject) of a data key of this run: ("pose", robot), ("clock", "world"),
-        ("state", robot), ...; None for anything else."""
+        """(family, subject) of a data key of this run: ("pose", robot), ("poses", "world"),
+        ("clock", "world"), ("decision", robot); None for anything else."""
         parts = key.split("/")
         if len(parts) < 4 or parts[0] != ROOT or parts[1] != self.run:
             return None
         rest = parts[2:]
         if rest == ["world", "clock"]:
             return "clock", WORLD
+        if rest == ["world", "poses"]:
+            return "poses", WORLD
         if len(rest) == 3 and rest[:2] == ["world", "pose"] and NAME.match(rest[2]):
             return "pose", rest[2]
         if len(rest) == 3 and rest[0] == "robot" and rest[2] in ROBOT_FAMILIES and NAME.match(rest[1]):

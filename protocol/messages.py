@@ -1,34 +1,49 @@
 """The messages of a run: one frozen dataclass per key family, msgpack on the wire.
 
-Every message carries the schema version, its type, the step k, the sim time t, the sender
-and stamp_ns (the sender's wall clock, time.time_ns(), for latency). Numbers travel as
-float64, so nothing is rounded on the way: a run over Zenoh sees the same bits as a run in
-one process.
+    Pose      world -> robot j     world/pose/<j>          q_j(k), the pose of j's leader as measured, u(k-1)
+    Poses     world -> observers   world/poses             every robot's q(k) and u(k-1), one message per step
+    Decision  robot j -> all       robot/<j>/decision      u_j(k), the plan u_hat_j(.; k+1) (Algorithm step 2d),
+                                                            and what j did (mode, J*, solve time, errors, ...)
+    Clock     world -> all         world/clock             start, done, abort
+
+Every message carries the schema version `v`, its `type`, the step `k`, the sim time `t`,
+the `sender` and `stamp_ns` (the sender's wall clock, time.time_ns(), for latency). Scalars
+and short vectors travel as msgpack float64; arrays (plans, the poses of a whole fleet) as
+msgpack bin holding little-endian float64, so nothing is rounded on the way: a run over Zenoh
+sees the same bits as a run in one process.
 
 `decode` is strict: payload size, msgpack, top-level type, schema version, message type,
-exact field set, field types, finiteness, shapes and the sender against the key. Any
-failure raises `MessageError` with one of `REASONS`, so callers can count rejections by
-reason; nothing that fails reaches a controller. ("step", a well-formed message for a step its receiver is not at: from
-the past, a replay, or the future; and "stale", a message too old when it is handled in real
-time, are raised by the receivers, which know the current step and the clock.)
+exact field set, field types (a float is a float64, an integer an integer, never a bool),
+finiteness, shapes (a plan has its sender's H inputs, a fleet array its N rows) and the
+sender against the key. Any failure raises `MessageError` with one of `REASONS`, so callers
+count rejections by reason; nothing that fails reaches a controller. ("step", a well-formed
+message for a step its receiver is not at, and "stale", a message too old when it is handled
+in real time, are raised by the receivers, which know the current step and the clock.)
+
+Decoding is written out per type (no generic field tables): it runs for every message a
+process receives, and the checks in the common case cost a few microseconds.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import ClassVar
 
 import msgpack
+import numpy as np
 
-SCHEMA_VERSION = 1
-MAX_PAYLOAD = 64 * 1024  # bytes; the largest real message (telemetry) is well under 1 KiB
+SCHEMA_VERSION = 2
+MAX_PAYLOAD = 64 * 1024  # bytes; the largest real message (the poses of 64 robots) is under 2 KiB
 MAX_STEP = 10**9
+MAX_ENTRIES = 4096  # entries of a map (robots of a run); the payload limit bounds it too
 REASONS = ("size", "msgpack", "structure", "schema", "type", "fields", "value", "finite", "shape", "sender", "step", "stale")
 MODES = ("script", "feedback", "mpc", "terminal", "relaxed", "fallback", "singular")
-CLOCK_PHASES = ("start", "step", "done", "abort")
+LEADER_PLAN = ("received", "zeros", "shifted", "lost", "none")
+CLOCK_PHASES = ("start", "done", "abort")
 ERROR_KEYS = ("dx", "dy", "dtheta", "l", "eta")
+WORLD = "world"
 
 
 class MessageError(ValueError):
@@ -38,7 +53,7 @@ class MessageError(ValueError):
         self.reason = reason
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Message:
     TYPE: ClassVar[str] = ""
     k: int
@@ -47,24 +62,62 @@ class Message:
     stamp_ns: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Pose(Message):
-    """The true pose q(k) of `robot`. World -> all, on world/pose/<robot>, at the start of step k.
-    u_applied: the command the world integrated over [t_{k-1}, t_k) (None at k = 0)."""
+    """World -> robot j, on world/pose/<j>, at the start of step k: its true pose q_j(k), the
+    poses of the robots j measures (`measured`: its leader's q_i(k), the Algorithm's step 1a
+    "measure or receive"; empty for a root) and u_applied, the command the world integrated
+    over [t_{k-1}, t_k) (None at k = 0)."""
 
     TYPE: ClassVar[str] = "pose"
     robot: str
     pose: tuple[float, float, float]
     u_applied: tuple[float, float] | None
+    measured: dict[str, tuple[float, float, float]]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
+class Poses(Message):
+    """World -> observers, on world/poses, once per step (after the robots' own Pose messages):
+    `poses` (N, 3) q(k) and `applied` (N, 2) u(k-1) (None at k = 0) of every robot, in the
+    scenario's order; cmd_latency_ms: for each command applied over [t_{k-1}, t_k), from its
+    sender's stamp to the world receiving it (each host's own clock)."""
+
+    TYPE: ClassVar[str] = "poses"
+    poses: np.ndarray
+    applied: np.ndarray | None
+    cmd_latency_ms: dict[str, float]
+
+
+@dataclass(frozen=True, eq=False)
+class Decision(Message):
+    """Robot j -> world, j's followers and observers, on robot/<j>/decision, during step k:
+    u = u_j(k) for the world; plan = u_hat_j(.; k+1), (H, 2), for j's followers (step 2d); and
+    what j did. leader_plan: "received", "zeros" (k = 0), "shifted" (missing or late: the last
+    one shifted), "lost" (shifted for more than H steps: degraded mode), "none" (root).
+    step_ms: the controller's wall time this step; cpu_s: the process's CPU time so far;
+    rejected: bad messages this robot has dropped so far, by reason."""
+
+    TYPE: ClassVar[str] = "decision"
+    u: tuple[float, float]
+    plan: np.ndarray
+    mode: str
+    cost: float | None
+    solve_ms: float | None
+    status: str
+    errors: dict[str, float] | None
+    leader_plan: str
+    step_ms: float
+    cpu_s: float
+    rejected: dict[str, int]
+
+
+@dataclass(frozen=True, eq=False)
 class Clock(Message):
     """World -> all, on world/clock: "start" before step 0, then "done" (after the final poses)
     or "abort" (with `detail`). late/missing: per-robot command counts (real-time mode);
     rejected: bad messages the world dropped, by reason; lost: robots whose liveliness token
-    vanished, with the step at which the world noticed (the last loss of each). Progress within a run is the poses' k.
-    ("step" is reserved for a per-step clock.)"""
+    vanished, with the step at which the world noticed (the last loss of each)."""
 
     TYPE: ClassVar[str] = "clock"
     phase: str
@@ -76,54 +129,7 @@ class Clock(Message):
     detail: str
 
 
-@dataclass(frozen=True)
-class State(Message):
-    """q_j(k) as robot j measured it. Robot j -> its followers, on robot/<j>/state, during step k
-    (the "measure or receive" of step 1a)."""
-
-    TYPE: ClassVar[str] = "state"
-    pose: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class Plan(Message):
-    """u_hat_j(.; k): H inputs starting at step k (= this message's k). Robot j -> its followers,
-    on robot/<j>/plan, sent during step k-1 (Algorithm step 2d)."""
-
-    TYPE: ClassVar[str] = "plan"
-    plan: tuple[tuple[float, float], ...]
-
-
-@dataclass(frozen=True)
-class Cmd(Message):
-    """u_j(k) = [v, w]. Robot j -> world, on robot/<j>/cmd, during step k."""
-
-    TYPE: ClassVar[str] = "cmd"
-    u: tuple[float, float]
-
-
-@dataclass(frozen=True)
-class Telemetry(Message):
-    """What robot j did at step k. Robot j -> observers, on robot/<j>/telemetry.
-    leader_plan: "received", "zeros" (k = 0), "shifted" (stale or missing, last one shifted),
-    "lost" (shifted for more than H steps: degraded mode), "none" (root). leader_state: "received", "predicted", "none". step_ms: the controller's wall
-    time this step; cpu_s: the process's CPU time so far; rejected: bad messages this robot has
-    dropped so far, by reason."""
-
-    TYPE: ClassVar[str] = "telemetry"
-    mode: str
-    cost: float | None
-    solve_ms: float | None
-    status: str
-    errors: dict[str, float] | None
-    leader_plan: str
-    leader_state: str
-    step_ms: float
-    cpu_s: float
-    rejected: dict[str, int]
-
-
-TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Pose, Clock, State, Plan, Cmd, Telemetry)}
+TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Pose, Poses, Decision, Clock)}
 
 
 def now_ns() -> int:
@@ -131,25 +137,41 @@ def now_ns() -> int:
 
 
 # ---------------------------------------------------------------- encoding
-def _wire(value: Any) -> Any:
-    if isinstance(value, tuple):
-        return [_wire(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _wire(v) for k, v in value.items()}
-    if hasattr(value, "item"):  # numpy scalars
-        return value.item()
-    return value
+def _bin(array: np.ndarray) -> bytes:
+    return np.ascontiguousarray(array, dtype="<f8").tobytes()
+
+
+def _floats(values) -> list[float]:
+    return [float(x) for x in values]
 
 
 def encode(message: Message) -> bytes:
-    body = {"v": SCHEMA_VERSION, "type": message.TYPE}
-    for f in fields(message):
-        body[f.name] = _wire(getattr(message, f.name))
+    body = {"v": SCHEMA_VERSION, "type": message.TYPE, "k": message.k, "t": float(message.t), "sender": message.sender,
+            "stamp_ns": message.stamp_ns}
+    if isinstance(message, Pose):
+        body.update(robot=message.robot, pose=_floats(message.pose),
+                    u_applied=None if message.u_applied is None else _floats(message.u_applied),
+                    measured={rid: _floats(q) for rid, q in message.measured.items()})
+    elif isinstance(message, Poses):
+        body.update(poses=_bin(message.poses), applied=None if message.applied is None else _bin(message.applied),
+                    cmd_latency_ms={rid: float(ms) for rid, ms in message.cmd_latency_ms.items()})
+    elif isinstance(message, Decision):
+        body.update(u=_floats(message.u), plan=_bin(message.plan), mode=message.mode,
+                    cost=None if message.cost is None else float(message.cost),
+                    solve_ms=None if message.solve_ms is None else float(message.solve_ms), status=message.status,
+                    errors=None if message.errors is None else {k: float(message.errors[k]) for k in ERROR_KEYS},
+                    leader_plan=message.leader_plan, step_ms=float(message.step_ms), cpu_s=float(message.cpu_s),
+                    rejected=dict(message.rejected))
+    elif isinstance(message, Clock):
+        body.update(phase=message.phase, steps=message.steps, late=dict(message.late), missing=dict(message.missing),
+                    rejected=dict(message.rejected), lost=dict(message.lost), detail=message.detail)
+    else:
+        raise TypeError(type(message))
     return msgpack.packb(body, use_bin_type=True)
 
 
-# ---------------------------------------------------------------- decoding
-def _float(value, name):
+# ---------------------------------------------------------------- decoding: field checks
+def _float(value, name: str) -> float:
     if type(value) is not float:
         raise MessageError("value", f"{name} must be a float64, got {type(value).__name__}")
     if not math.isfinite(value):
@@ -157,7 +179,11 @@ def _float(value, name):
     return value
 
 
-def _int(value, name, lo=0, hi=MAX_STEP):
+def _opt_float(value, name: str) -> float | None:
+    return None if value is None else _float(value, name)
+
+
+def _int(value, name: str, lo: int = 0, hi: int = MAX_STEP) -> int:
     if type(value) is not int:
         raise MessageError("value", f"{name} must be an integer, got {type(value).__name__}")
     if not lo <= value <= hi:
@@ -165,7 +191,7 @@ def _int(value, name, lo=0, hi=MAX_STEP):
     return value
 
 
-def _str(value, name, options=None, limit=256):
+def _str(value, name: str, options=None, limit: int = 256) -> str:
     if type(value) is not str or len(value) > limit:
         raise MessageError("value", f"{name} must be a string of at most {limit} characters")
     if options is not None and value not in options:
@@ -173,9 +199,13 @@ def _str(value, name, options=None, limit=256):
     return value
 
 
-def _vector(value, name, n):
-    if type(value) is list and len(value) == n and all(type(x) is float for x in value) and all(map(math.isfinite, value)):
-        return tuple(value)  # the common case, checked in one pass; the rest says what is wrong
+def _vector(value, name: str, n: int) -> tuple[float, ...]:
+    if type(value) is list and len(value) == n:
+        for x in value:
+            if type(x) is not float or not math.isfinite(x):
+                break
+        else:
+            return tuple(value)  # the common case, in one pass; the rest says what is wrong
     if type(value) is not list:
         raise MessageError("value", f"{name} must be a list")
     if len(value) != n:
@@ -183,57 +213,117 @@ def _vector(value, name, n):
     return tuple(_float(x, f"{name}[{i}]") for i, x in enumerate(value))
 
 
-def _optional(check):
-    return lambda value, name: None if value is None else check(value, name)
+def _array(value, name: str, rows: int, cols: int) -> np.ndarray:
+    """A (rows, cols) float64 array from msgpack bin (little-endian); read-only."""
+    if type(value) is not bytes:
+        raise MessageError("value", f"{name} must be bin (little-endian float64), got {type(value).__name__}")
+    if len(value) != 8 * rows * cols:
+        raise MessageError("shape", f"{name} has {len(value)} bytes, expected {rows} x {cols} float64")
+    array = np.frombuffer(value, dtype="<f8").reshape(rows, cols)
+    if not np.isfinite(array).all():
+        raise MessageError("finite", f"{name} has non-finite entries")
+    return array
 
 
-def _counts(value, name, limit=64):
-    if type(value) is not dict or len(value) > limit:
-        raise MessageError("value", f"{name} must be a map of at most {limit} entries")
+def _counts(value, name: str) -> dict[str, int]:
+    if type(value) is not dict or len(value) > MAX_ENTRIES:
+        raise MessageError("value", f"{name} must be a map of at most {MAX_ENTRIES} entries")
     return {_str(k, f"{name} key", limit=64): _int(v, f"{name}[{k}]") for k, v in value.items()}
 
 
-def _errors(value, name):
-    if type(value) is not dict or sorted(value) != sorted(ERROR_KEYS):
+def _errors(value, name: str) -> dict[str, float] | None:
+    if value is None:
+        return None
+    if type(value) is not dict or value.keys() != _ERROR_SET:
         raise MessageError("value", f"{name} must map exactly {ERROR_KEYS}")
     return {k: _float(value[k], f"{name}.{k}") for k in ERROR_KEYS}
 
 
-def _plan(value, name, length):
-    if type(value) is not list:
-        raise MessageError("value", f"{name} must be a list")
-    if length is not None and len(value) != length:
-        raise MessageError("shape", f"{name} has {len(value)} inputs, expected H = {length}")
-    if not 1 <= len(value) <= 1000:
-        raise MessageError("shape", f"{name} has {len(value)} inputs")
-    return tuple(_vector(u, f"{name}[{m}]", 2) for m, u in enumerate(value))
+def _latencies(value, name: str) -> dict[str, float]:
+    if type(value) is not dict or len(value) > MAX_ENTRIES:
+        raise MessageError("value", f"{name} must be a map of at most {MAX_ENTRIES} entries")
+    return {_str(rid, f"{name} key", limit=64): _float(ms, f"{name}[{rid}]") for rid, ms in value.items()}
 
 
-_COMMON = {
-    "k": lambda v, n: _int(v, n),
-    "t": _float,
-    "sender": lambda v, n: _str(v, n, limit=64),
-    "stamp_ns": lambda v, n: _int(v, n, 0, 2**63 - 1),
-}
-_FIELDS = {
-    "pose": {"robot": lambda v, n: _str(v, n, limit=64), "pose": lambda v, n: _vector(v, n, 3),
-             "u_applied": _optional(lambda v, n: _vector(v, n, 2))},
-    "clock": {"phase": lambda v, n: _str(v, n, CLOCK_PHASES), "steps": lambda v, n: _int(v, n),
-              "late": _counts, "missing": _counts, "rejected": _counts, "lost": _counts, "detail": lambda v, n: _str(v, n, limit=1024)},
-    "state": {"pose": lambda v, n: _vector(v, n, 3)},
-    "plan": {},  # checked with its expected length below
-    "cmd": {"u": lambda v, n: _vector(v, n, 2)},
-    "telemetry": {"mode": lambda v, n: _str(v, n, MODES), "cost": _optional(_float), "solve_ms": _optional(_float),
-                  "status": lambda v, n: _str(v, n, limit=256), "errors": _optional(_errors),
-                  "leader_plan": lambda v, n: _str(v, n, ("received", "zeros", "shifted", "lost", "none")),
-                  "leader_state": lambda v, n: _str(v, n, ("received", "predicted", "none")),
-                  "step_ms": _float, "cpu_s": _float, "rejected": _counts},
+def _measured(value, name: str) -> dict[str, tuple[float, float, float]]:
+    if type(value) is not dict or len(value) > MAX_ENTRIES:
+        raise MessageError("value", f"{name} must be a map of at most {MAX_ENTRIES} entries")
+    return {_str(rid, f"{name} key", limit=64): _vector(q, f"{name}[{rid}]", 3) for rid, q in value.items()}
+
+
+_ERROR_SET = frozenset(ERROR_KEYS)
+_COMMON = ("v", "type", "k", "t", "sender", "stamp_ns")
+_KEYS = {
+    "pose": frozenset((*_COMMON, "robot", "pose", "u_applied", "measured")),
+    "poses": frozenset((*_COMMON, "poses", "applied", "cmd_latency_ms")),
+    "decision": frozenset((*_COMMON, "u", "plan", "mode", "cost", "solve_ms", "status", "errors", "leader_plan", "step_ms",
+                           "cpu_s", "rejected")),
+    "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "detail")),
 }
 
 
-def decode(payload: bytes, *, expect: str, subject: str, plan_length: int | None = None) -> Message:
-    """Decode a message of type `expect` received on a key whose subject is `subject` (the
-    robot of pose/state/plan/cmd/telemetry keys, "world" for the clock)."""
+def _common(body: dict) -> tuple[int, float, str, int]:
+    return (_int(body["k"], "k"), _float(body["t"], "t"), _str(body["sender"], "sender", limit=64),
+            _int(body["stamp_ns"], "stamp_ns", 0, 2**63 - 1))
+
+
+# ---------------------------------------------------------------- decoding: one function per type
+def _pose(body: dict, subject: str, rows) -> Pose:
+    k, t, sender, stamp = _common(body)
+    robot = _str(body["robot"], "robot", limit=64)
+    if sender != WORLD or robot != subject:
+        raise MessageError("sender", f"a pose from {sender!r} about {robot!r} on the key of {subject!r}")
+    applied = body["u_applied"]
+    return Pose(k=k, t=t, sender=sender, stamp_ns=stamp, robot=robot, pose=_vector(body["pose"], "pose", 3),
+                u_applied=None if applied is None else _vector(applied, "u_applied", 2),
+                measured=_measured(body["measured"], "measured"))
+
+
+def _poses(body: dict, subject: str, rows) -> Poses:
+    if rows is None:
+        raise ValueError("decoding poses needs the number of robots")
+    k, t, sender, stamp = _common(body)
+    if sender != WORLD:
+        raise MessageError("sender", f"poses from {sender!r}")
+    applied = body["applied"]
+    return Poses(k=k, t=t, sender=sender, stamp_ns=stamp, poses=_array(body["poses"], "poses", rows, 3),
+                 applied=None if applied is None else _array(applied, "applied", rows, 2),
+                 cmd_latency_ms=_latencies(body["cmd_latency_ms"], "cmd_latency_ms"))
+
+
+def _decision(body: dict, subject: str, rows) -> Decision:
+    if rows is None:
+        raise ValueError("decoding a decision needs its sender's plan length")
+    k, t, sender, stamp = _common(body)
+    if sender != subject:
+        raise MessageError("sender", f"a decision from {sender!r} on the key of {subject!r}")
+    return Decision(
+        k=k, t=t, sender=sender, stamp_ns=stamp, u=_vector(body["u"], "u", 2), plan=_array(body["plan"], "plan", rows, 2),
+        mode=_str(body["mode"], "mode", MODES), cost=_opt_float(body["cost"], "cost"),
+        solve_ms=_opt_float(body["solve_ms"], "solve_ms"), status=_str(body["status"], "status"),
+        errors=_errors(body["errors"], "errors"), leader_plan=_str(body["leader_plan"], "leader_plan", LEADER_PLAN),
+        step_ms=_float(body["step_ms"], "step_ms"), cpu_s=_float(body["cpu_s"], "cpu_s"),
+        rejected=_counts(body["rejected"], "rejected"),
+    )
+
+
+def _clock(body: dict, subject: str, rows) -> Clock:
+    k, t, sender, stamp = _common(body)
+    if sender != WORLD:
+        raise MessageError("sender", f"a clock from {sender!r}")
+    return Clock(k=k, t=t, sender=sender, stamp_ns=stamp, phase=_str(body["phase"], "phase", CLOCK_PHASES),
+                 steps=_int(body["steps"], "steps"), late=_counts(body["late"], "late"),
+                 missing=_counts(body["missing"], "missing"), rejected=_counts(body["rejected"], "rejected"),
+                 lost=_counts(body["lost"], "lost"), detail=_str(body["detail"], "detail", limit=1024))
+
+
+_DECODERS = {"pose": _pose, "poses": _poses, "decision": _decision, "clock": _clock}
+
+
+def decode(payload: bytes, *, expect: str, subject: str, rows: int | None = None) -> Message:
+    """Decode a message of type `expect` received on a key whose subject is `subject` (the robot
+    of pose and decision keys, "world" for poses and the clock). `rows`: the plan length H of
+    the sender of a decision, the number of robots N for poses."""
     if len(payload) > MAX_PAYLOAD:
         raise MessageError("size", f"{len(payload)} bytes > {MAX_PAYLOAD}")
     try:
@@ -246,18 +336,8 @@ def decode(payload: bytes, *, expect: str, subject: str, plan_length: int | None
         raise MessageError("schema", f"schema version {body.get('v')!r}, expected {SCHEMA_VERSION}")
     if body.get("type") != expect:
         raise MessageError("type", f"message type {body.get('type')!r}, expected {expect!r}")
-    spec = {**_COMMON, **_FIELDS[expect]}
-    names = set(spec) | ({"plan"} if expect == "plan" else set())
-    got = set(body) - {"v", "type"}
-    if got != names:
-        missing, extra = sorted(names - got), sorted(map(str, got - names))
+    expected = _KEYS[expect]
+    if body.keys() != expected:
+        missing, extra = sorted(expected - body.keys()), sorted(map(str, body.keys() - expected))
         raise MessageError("fields", f"missing {missing}, unexpected {extra}")
-    values = {name: check(body[name], name) for name, check in spec.items()}
-    if expect == "plan":
-        values["plan"] = _plan(body["plan"], "plan", plan_length)
-    message = TYPES[expect](**values)
-    owner = message.robot if expect == "pose" else message.sender
-    sender_ok = (message.sender == "world" and owner == subject) if expect in ("pose", "clock") else (message.sender == subject)
-    if not sender_ok:
-        raise MessageError("sender", f"sender {message.sender!r} (about {owner!r}) on a key of {subject!r}")
-    return message
+    return _DECODERS[expect](body, subject, rows)

@@ -42,7 +42,7 @@ class FleetUnderTest:
         self.info = info
         self.session = zenoh.open(zenoh.Config.from_file(info["observer"]))  # what observer.json5 is for
         keys = Keys(info["run"])
-        self.session.declare_subscriber(keys.all_poses, self._on_pose)
+        self.session.declare_subscriber(keys.poses, self._on_pose)
         return self
 
     def _on_pose(self, sample) -> None:

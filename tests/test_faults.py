@@ -53,23 +53,24 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
         try:
             session = sessions["observer"]
             seen, replay = [], []
-            session.declare_subscriber(keys.all_poses, lambda s: seen.append(1))
-            session.declare_subscriber(keys.all_robots("plan"), lambda s: replay.append((str(s.key_expr), s.payload.to_bytes())))
+            session.declare_subscriber(keys.poses, lambda s: seen.append(1))
+            session.declare_subscriber(keys.all_decisions, lambda s: replay.append((str(s.key_expr), s.payload.to_bytes())))
             deadline = time.monotonic() + 60
-            while len(seen) < 10 * len(ids):  # the run is under way (step 10)
+            while len(seen) < 10:  # the run is under way (step 10)
                 assert launcher.poll() is None and time.monotonic() < deadline
                 time.sleep(0.01)
-            targets = [(keys.pose(r), "pose", r, "world") for r in ids] + [(keys.clock, "clock", "world", "world")]
-            targets += [(keys.robot(r, f), f, r, f"robot-{r}") for r in ids for f in ("state", "plan", "cmd", "telemetry")]
+            targets = [(keys.pose(r), "pose", r, "world") for r in ids]
+            targets += [(keys.poses, "poses", "world", "world"), (keys.clock, "clock", "world", "world")]
+            targets += [(keys.decision(r), "decision", r, f"robot-{r}") for r in ids]
             publishers = {key: sessions[user].declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
                           for key, _, _, user in targets}
             rng = np.random.default_rng(2024)
             while min(sent.get(key, 0) for key, _, _, _ in targets) < 1000:
                 for key, family, subject, _ in targets:
-                    payloads = bad_payloads(rng, family, subject, horizon=6)
+                    payloads = bad_payloads(rng, family, subject, rows=len(ids) if family == "poses" else 6)
                     if sent.get(key, 0) < 40:
                         payloads += BIG
-                    if family == "plan" and replay:
+                    if family == "decision" and replay:
                         payloads += [p for k, p in replay[:20] if k == key]  # replayed old messages
                     for payload in payloads:
                         publishers[key].put(payload)
@@ -97,9 +98,10 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
             totals[reason] = totals.get(reason, 0) + n
     for reason in ("size", "msgpack", "structure", "schema", "fields", "value", "finite", "shape", "sender", "step"):
         assert totals.get(reason, 0) > 0, (reason, totals)
-    assert sum(rejected["world"].values()) >= 5 * 1000  # every cmd key's flood reached the world, rejected
+    assert sum(rejected["world"].values()) >= 5 * 1000  # every decision key's flood reached the world, rejected
+    assert sum(rejected["launcher"].values()) >= 5 * 1000  # and the launcher (poses, clock, decisions)
     for rid in ids[1:]:
-        assert sum(rejected[rid].values()) >= 2 * 1000  # its pose, its leader's state and plan
+        assert sum(rejected[rid].values()) >= 2 * 1000  # its pose and its leader's decisions
     for log in tmp_path.glob("*.log"):  # rate-limited: thousands rejected, a few lines logged
         assert len(log.read_text().splitlines()) < 100, log.name
 

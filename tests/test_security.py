@@ -9,14 +9,16 @@ import os
 import stat
 import time
 
+import msgpack
+import numpy as np
 import pytest
 import zenoh
 
+from badinput import template
 from conftest import reference_run
 from fault_helpers import FleetUnderTest, session_as
 from protocol.bus import client_session
 from protocol.keys import Keys
-from protocol.messages import Plan, Pose, State, encode, now_ns
 
 pytestmark = pytest.mark.fleet
 LONG = ("--set", "scenario.duration=100.0")  # 500 lockstep steps: time to act during the run
@@ -60,16 +62,14 @@ def test_a_robot_cannot_put_on_another_robots_keys_or_poses_or_declare_its_token
             time.sleep(0.3)
             forged = []
             for k in range(fleet.step + 1, fleet.step + 40):  # valid messages: they would change the run if delivered
-                forged += [
-                    (keys.robot("3", "plan"), encode(Plan(k=k, t=0.0, sender="3", stamp_ns=now_ns(), plan=((50.0, 0.3),) * 6))),
-                    (keys.robot("3", "state"), encode(State(k=k, t=0.0, sender="3", stamp_ns=now_ns(), pose=(0.0, 0.0, 0.0)))),
-                    (keys.pose("3"), encode(Pose(k=k, t=0.0, sender="world", stamp_ns=now_ns(), robot="3", pose=(0.0, 0.0, 0.0), u_applied=None))),
-                ]
+                decision = {**template("decision", "3", k, 6), "stamp_ns": time.time_ns(), "plan": np.full((6, 2), 50.0).tobytes()}
+                pose = {**template("pose", "4", k, 0), "stamp_ns": time.time_ns(), "measured": {"3": [0.0, 0.0, 0.0]}}
+                forged += [(keys.decision("3"), msgpack.packb(decision)), (keys.pose("4"), msgpack.packb(pose))]
             for key, payload in forged:
                 robot2.put(key, payload)
             forged_token = robot2.liveliness().declare_token(keys.alive("robot", "3", "forged"))
-            control = b"robot 2 on its own telemetry key"
-            robot2.put(keys.robot("2", "telemetry"), control)  # allowed: delivered (and rejected as garbage)
+            control = b"robot 2 on its own decision key"
+            robot2.put(keys.decision("2"), control)  # allowed: delivered (and rejected as garbage)
             own_token = robot2.liveliness().declare_token(keys.alive("robot", "2", "control"))
             time.sleep(1.0)
             assert tap.saw(control) and keys.alive("robot", "2", "control") in tap.tokens  # positive controls
@@ -93,10 +93,10 @@ def test_the_observer_receives_everything_and_can_put_nothing(tmp_path):
             observed, received = Tap(observer, keys), Tap(receiver, keys)
             time.sleep(1.0)
             families = {keys.parse(k)[0] for k, _ in observed.payloads if keys.parse(k)}
-            assert families >= {"pose", "state", "plan", "cmd", "telemetry"}, families
+            assert families >= {"pose", "poses", "decision"}, families
             assert any("/alive/robot/" in t for t in observed.tokens) and any("/alive/world/" in t for t in observed.tokens)
             attempt = b"an observer's put"
-            for key in (keys.robot("2", "plan"), keys.pose("2"), keys.clock, keys.robot("4", "cmd")):
+            for key in (keys.decision("2"), keys.pose("2"), keys.poses, keys.clock, keys.decision("4")):
                 observer.put(key, attempt)
             token = observer.liveliness().declare_token(keys.alive("robot", "5", "observer"))
             control = b"the world's put"

@@ -1,8 +1,11 @@
 """`fleet world`: the plant. It owns the true poses, integrates (1) for every robot with
-world.model.step_poses, is the only publisher of poses, and never runs a controller.
+world.model.step_poses, is the only publisher of poses, and never runs a controller. It is
+also the robots' sensor: robot j's Pose carries the pose of its leader, measured at the same
+instant as its own (the Algorithm's step 1a "measure or receive").
 
-Lockstep (default): publish q(k) for every robot, wait for every robot's cmd(k), integrate
-one dt, repeat. Deterministic: a lockstep run reproduces the in-process reference bit for bit.
+Lockstep (default): publish q(k) for every robot, wait for every robot's Decision(k),
+integrate one dt with their commands u(k), repeat. Deterministic: a lockstep run reproduces
+the in-process reference bit for bit.
 
 Real time: step 0 waits for every robot's command (a start-up handshake); then step k is
 integrated at wall time t0 + (k+1) dt / rtf with the latest command of each robot received by
@@ -26,9 +29,9 @@ import numpy as np
 import zenoh
 
 from launch.scenario import Scenario
-from protocol.bus import APPEARED, VANISHED, Inbox, Rejections
+from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections
 from protocol.keys import WORLD, Keys
-from protocol.messages import Clock, MessageError, Pose, decode, encode, now_ns
+from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, now_ns
 from protocol.process import instance_id
 from world.model import step_poses
 
@@ -43,12 +46,19 @@ class World:
         self.scenario, self.keys, self.session, self.log = scenario, keys, session, log
         self.mode, self.rtf, self.timeout = mode, rtf, timeout
         self.ids = tuple(r.id for r in scenario.robots)
+        self.leaders = {r.id: r.leader for r in scenario.robots}
+        self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
+        self._cmd_link = None  # injected faults on the robots' commands as the world receives them
+        if (link := scenario.faults.link("cmd")) is not None:
+            rng = np.random.default_rng([scenario.faults.seed, *map(ord, WORLD)])
+            self._cmd_link = FaultyLink(link, rng, self.inbox, DelayLine() if link.delay else None)
+        self._latency_ms: dict[str, float] = {}  # of the commands applied over the last step
         self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)
         self.late = {rid: 0 for rid in self.ids}
         self.missing = {rid: 0 for rid in self.ids}
-        self._cmds: dict[int, dict[str, tuple[np.ndarray, int]]] = {}  # step -> robot -> (u, receive time ns)
+        self._cmds: dict[int, dict[str, tuple[np.ndarray, int, int]]] = {}  # step -> robot -> (u, receive ns, stamp ns)
         self._applied_steps: set[int] = set()
         self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # steps integrated without their cmd
         self.step_latency_s: list[float] = []  # lockstep: poses of step k out -> last cmd(k) in
@@ -64,6 +74,7 @@ class World:
     def _publishers(self):
         block = zenoh.CongestionControl.BLOCK
         self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=block) for rid in self.ids}
+        self._poses_pub = self.session.declare_publisher(self.keys.poses, congestion_control=block)
         self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block)
 
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
@@ -73,11 +84,17 @@ class World:
         self._clock_pub.put(encode(message))
 
     def _publish_poses(self, k: int, poses: np.ndarray, applied: np.ndarray | None) -> None:
+        """Each robot's Pose (its own and its leader's, measured now), then one Poses for observers."""
         t = k * self.scenario.dt
+        q = {rid: tuple(map(float, poses[n])) for n, rid in enumerate(self.ids)}
         for n, rid in enumerate(self.ids):
             u = None if applied is None else (float(applied[n, 0]), float(applied[n, 1]))
-            message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=tuple(map(float, poses[n])), u_applied=u)
+            leader = self.leaders[rid]
+            message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=q[rid], u_applied=u,
+                           measured={leader: q[leader]} if leader else {})
             self._pose_pub[rid].put(encode(message))
+        self._poses_pub.put(encode(Poses(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), poses=poses, applied=applied,
+                                         cmd_latency_ms=self._latency_ms)))
 
     def _drain(self, timeout: float, current: int) -> None:
         """Read the inbox for up to `timeout` seconds (returns after the first item)."""
@@ -92,11 +109,13 @@ class World:
             self._liveliness(key, payload is APPEARED, received_ns)
             return
         parsed = self.keys.parse(key)
-        if parsed is None or parsed[0] != "cmd" or parsed[1] not in self.ids:
+        if parsed is None or parsed[0] != "decision" or parsed[1] not in self.ids:
+            return
+        if self._cmd_link is not None and not self._cmd_link.admit(item):
             return
         robot = parsed[1]
         try:
-            cmd = decode(payload, expect="cmd", subject=robot)
+            cmd = decode(payload, expect="decision", subject=robot, rows=self.plan_lengths[robot])
             if cmd.k in self._applied_steps:
                 if cmd.k in self._overdue[robot]:  # real time: it missed its deadline, and arrives now
                     self._overdue[robot].discard(cmd.k)
@@ -112,7 +131,7 @@ class World:
         except MessageError as error:
             self.rejections.add(error, key)
             return
-        self._cmds[cmd.k][robot] = (np.array(cmd.u), received_ns)
+        self._cmds[cmd.k][robot] = (np.array(cmd.u), received_ns, cmd.stamp_ns)
 
     def _liveliness(self, key: str, appeared: bool, received_ns: int) -> None:
         parsed = self.keys.parse_alive(key)
@@ -146,8 +165,8 @@ class World:
         self.log.info("all %d robots%s are up", len(self.ids), " and " + ", ".join(self.expect) if self.expect else "")
 
     def run(self) -> np.ndarray:
-        self.inbox.watch_liveliness(self.session, self.keys.prefix + "/alive/**")
-        self.inbox.subscribe(self.session, self.keys.all_robots("cmd"))
+        self.inbox.watch_liveliness(self.session, self.keys.all_alive)
+        self.inbox.subscribe(self.session, self.keys.all_decisions)
         self._publishers()
         token = self.session.liveliness().declare_token(self.keys.alive("world", WORLD, instance_id()))
         try:
@@ -178,12 +197,12 @@ class World:
             else:
                 published_ns = time.time_ns()
                 inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf)
-                arrivals = [t for _, t in self._cmds.get(k, {}).values()]
+                arrivals = [t for _, t, _ in self._cmds.get(k, {}).values()]
                 self.realtime_trace.append((k, published_ns, max(arrivals, default=0), self._deadline_ns))
             held = inputs
             applied = inputs
             self._applied_steps.add(k)
-            self._cmds.pop(k, None)
+            self._latency_ms = {rid: (recv - stamp) / 1e6 for rid, (_, recv, stamp) in self._cmds.pop(k, {}).items()}
             poses = step_poses(poses, inputs, dt)
         self._publish_poses(K, poses, applied)
         self._finish_counts(K)

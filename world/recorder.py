@@ -1,4 +1,5 @@
-"""`fleet record`: taps every message of a run and writes one Rerun recording (.rrd).
+"""`fleet record`: taps the world's poses, every robot's decisions and the clock, and writes
+one Rerun recording (.rrd).
 
 What it logs, one batch per step (each archetype carries every robot at once):
   map/robots/body      a circle per robot, coloured by its mode (as the paper draws robots)
@@ -11,7 +12,7 @@ What it logs, one batch per step (each archetype carries every robot at once):
   errors/{dx,dy,dtheta,l,eta}     formation errors (3) and e_ij, one series per follower (target 0)
   formation/{l,eta}, formation/{l,eta}_setpoint   actual value and set point per follower
   inputs/{v,w} and inputs/{v,w}_limits            applied inputs and the bounds of U
-  mpc/cost (J*), mpc/solve_ms, bus/latency_ms (receive time - send stamp of each cmd)
+  mpc/cost (J*), mpc/solve_ms, bus/latency_ms (each command from its send stamp to the world receiving it)
   events               start, done, abort
 Timelines: sim_time (the step's t) and wall_time (when the world published the step).
 The blueprint lays out the map beside the time series.
@@ -30,7 +31,7 @@ import rerun.blueprint as rrb
 
 from agents.geometry import formation_errors, separation_bearing
 from launch.scenario import Scenario
-from protocol.bus import Inbox, Rejections, decode_observed
+from protocol.bus import Rejections, Tap, decode_observed
 from protocol.keys import Keys
 from protocol.messages import MessageError
 from protocol.process import StopFlag, instance_id
@@ -48,12 +49,10 @@ CIRCLE = np.array([(math.cos(a), math.sin(a)) for a in np.linspace(0, 2 * math.p
 class Step:
     """What has arrived for one step k."""
 
-    poses: dict[str, tuple] = field(default_factory=dict)
+    poses: np.ndarray | None = None  # (N, 3), from the world's Poses
     stamp_ns: int = 0
-    cmds: dict[str, tuple] = field(default_factory=dict)
-    latency_ms: dict[str, float] = field(default_factory=dict)
-    plans: dict[str, np.ndarray] = field(default_factory=dict)  # plans sent during k (for k+1)
-    telemetry: dict[str, object] = field(default_factory=dict)
+    decisions: dict[str, object] = field(default_factory=dict)  # robot -> Decision of step k
+    latency_ms: dict[str, float] = field(default_factory=dict)  # of the commands of step k, as the world received them
 
 
 def blueprint() -> rrb.Blueprint:
@@ -75,18 +74,18 @@ class Recorder:
         self.ids = tuple(r.id for r in scenario.robots)
         self.followers = tuple(r.id for r in scenario.robots if r.leader is not None)
         self.rejections = Rejections(log)
-        self.inbox = Inbox(self.rejections)
+        self.tap = Tap(self.rejections)
         self.steps: dict[int, Step] = {}
         self.trail = []  # poses (N, 2) of the current trail chunk
         self.logged = -1  # last step logged
         self.finished: str | None = None
-        self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
+        self.rows = {"poses": len(self.ids), **{rid: scenario.plan_length(rid) for rid in self.ids}}
+        self.index = {rid: n for n, rid in enumerate(self.ids)}
 
     # ------------------------------------------------------------ intake
-    def _handle(self, item) -> None:
-        key, payload, recv_ns = item
+    def _handle(self, key: str, payload: bytes) -> None:
         try:
-            observed = decode_observed(self.keys, self.ids, key, payload, self.plan_lengths)
+            observed = decode_observed(self.keys, self.ids, key, payload, self.rows)
         except MessageError as error:
             self.rejections.add(error, key)
             return
@@ -99,36 +98,31 @@ class Recorder:
                 rr.log("events", rr.TextLog(f"{message.phase} at step {message.k} {message.detail}".strip(),
                                             level="INFO" if message.phase == "done" else "ERROR"))
             return
-        k = message.k - 1 if family == "plan" else message.k
-        if k <= self.logged:
-            return  # that step is logged already
-        step = self.steps.setdefault(k, Step())
-        if family == "pose":
-            step.poses[subject] = message.pose
-            step.stamp_ns = max(step.stamp_ns, message.stamp_ns)
-        elif family == "cmd":
-            step.cmds[subject] = message.u
-            step.latency_ms[subject] = (recv_ns - message.stamp_ns) * 1e-6
-        elif family == "plan":
-            step.plans[subject] = np.array(message.plan)
-        elif family == "telemetry":
-            step.telemetry[subject] = message
+        if family == "poses":
+            if message.k - 1 > self.logged and message.cmd_latency_ms:
+                self.steps.setdefault(message.k - 1, Step()).latency_ms = message.cmd_latency_ms
+            if message.k > self.logged:
+                step = self.steps.setdefault(message.k, Step())
+                step.poses, step.stamp_ns = message.poses, message.stamp_ns
+        elif family == "decision" and message.k > self.logged:
+            self.steps.setdefault(message.k, Step()).decisions[subject] = message
 
     LAG = 10  # steps: a step still incomplete when the poses of k + LAG are in is logged as it is
 
     def _flush_ready(self, final: bool = False) -> None:
-        """Log steps in order: step k once all its messages are in (poses, cmds, plans and
-        telemetry of every robot), or once the poses of step k + LAG are (something was lost);
-        at the end, everything."""
+        """Log steps in order: step k once all its messages are in (the poses, and every
+        robot's decision), or once the poses of step k + LAG are (something was lost); at the
+        end, everything."""
         n = len(self.ids)
         while self.steps:
             k = min(self.steps)
             step, later = self.steps[k], self.steps.get(k + self.LAG)
-            complete = min(len(step.poses), len(step.cmds), len(step.plans), len(step.telemetry)) == n
-            if not (final or complete or (later is not None and len(later.poses) == n)):
+            after = self.steps.get(k + 1)  # its Poses carry the latency of step k's commands
+            complete = step.poses is not None and len(step.decisions) == n and after is not None and after.poses is not None
+            if not (final or complete or (later is not None and later.poses is not None)):
                 return
             self.steps.pop(k)
-            if len(step.poses) == n:
+            if step.poses is not None:
                 self._log_step(k, step)
             self.logged = k
 
@@ -137,10 +131,10 @@ class Recorder:
         sc = self.scenario
         rr.set_time("sim_time", duration=k * sc.dt)
         rr.set_time("wall_time", timestamp=step.stamp_ns * 1e-9)
-        q = {rid: np.array(step.poses[rid]) for rid in self.ids}
-        modes = [getattr(step.telemetry.get(rid), "mode", "script" if sc.robot(rid).leader is None else None) for rid in self.ids]
+        poses = step.poses
+        q = {rid: poses[n] for n, rid in enumerate(self.ids)}
+        modes = [getattr(step.decisions.get(rid), "mode", "script" if sc.robot(rid).leader is None else None) for rid in self.ids]
         colours = [MODE_COLOURS.get(m, MODE_COLOURS[None]) for m in modes]
-        poses = np.array([q[rid] for rid in self.ids])
         centres = poses[:, :2]
         radius = 3.0
         rr.log("map/robots/body", rr.LineStrips2D(centres[:, None, :] + radius * CIRCLE[None], colors=colours, radii=0.3))
@@ -149,8 +143,9 @@ class Recorder:
         self._log_trail(k, centres)
         predicted = []
         for rid in self.ids:
-            if rid in step.cmds and rid in step.plans:
-                inputs = np.vstack([np.array(step.cmds[rid]).reshape(1, 2), step.plans[rid]])
+            if rid in step.decisions:
+                decision = step.decisions[rid]
+                inputs = np.vstack([np.array(decision.u).reshape(1, 2), decision.plan])
                 path = numeric_rollout(sc.dt, len(inputs))(q[rid], inputs)
                 predicted.append(np.vstack([q[rid][:2], path[:, :2]]))
         if predicted:
@@ -197,16 +192,16 @@ class Recorder:
             rr.log("formation/l_setpoint", rr.Scalars([sc.robot(f).setpoint.l for f in followers]))
             rr.log("formation/eta_setpoint", rr.Scalars([sc.robot(f).setpoint.eta for f in followers]))
         nan = float("nan")
-        inputs = [step.cmds.get(rid, (nan, nan)) for rid in self.ids]
+        decisions = [step.decisions.get(rid) for rid in self.ids]
+        inputs = [(nan, nan) if d is None else d.u for d in decisions]
         rr.log("inputs/v", rr.Scalars([u[0] for u in inputs]))
         rr.log("inputs/w", rr.Scalars([u[1] for u in inputs]))
         limited = [sc.robot(rid).limits for rid in self.ids if sc.robot(rid).limits is not None]
         if limited:
             rr.log("inputs/v_limits", rr.Scalars([min(b.v_min for b in limited), max(b.v_max for b in limited)]))
             rr.log("inputs/w_limits", rr.Scalars([min(b.w_min for b in limited), max(b.w_max for b in limited)]))
-        telemetry = [step.telemetry.get(rid) for rid in self.ids]
-        rr.log("mpc/cost", rr.Scalars([nan if t is None or t.cost is None else t.cost for t in telemetry]))
-        rr.log("mpc/solve_ms", rr.Scalars([nan if t is None or t.solve_ms is None else t.solve_ms for t in telemetry]))
+        rr.log("mpc/cost", rr.Scalars([nan if d is None or d.cost is None else d.cost for d in decisions]))
+        rr.log("mpc/solve_ms", rr.Scalars([nan if d is None or d.solve_ms is None else d.solve_ms for d in decisions]))
         rr.log("bus/latency_ms", rr.Scalars([step.latency_ms.get(rid, nan) for rid in self.ids]))
 
     def _log_static(self) -> None:
@@ -230,19 +225,15 @@ class Recorder:
         rr.save(self.path, default_blueprint=blueprint())
         self._log_static()
         rr.log("events", rr.TextLog(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots"))
-        self.inbox.subscribe(self.session, self.keys.clock)
-        self.inbox.subscribe(self.session, self.keys.all_poses)
-        for family in ("cmd", "plan", "telemetry"):  # state repeats the world's poses: not needed here
-            self.inbox.subscribe(self.session, self.keys.all_robots(family))
+        for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
+            self.tap.subscribe(self.session, key)
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
         try:
             while self.finished is None:
                 self.stop.check()
-                item = self.inbox.get(0.2)
-                while item is not None and self.stop.signum is None:  # a busy bus must not delay a stop
-                    self._handle(item)
-                    item = self.inbox.get(0)
+                self._take(lambda: self.stop.signum is None)  # a busy bus must not delay a stop
                 self._flush_ready()
+                time.sleep(self.TICK)
             return self.finished
         finally:
             try:
@@ -250,10 +241,18 @@ class Recorder:
             finally:
                 token.undeclare()
 
+    TICK = 0.05  # s: the recorder takes what arrived in batches, off the fleet's critical path
+
+    def _take(self, go_on) -> None:
+        """Handle what the tap holds, while go_on()."""
+        for key, payload in self.tap.drain():
+            self._handle(key, payload)
+            if not go_on():
+                return
+
     def _complete(self, K: int) -> bool:
         n, last, final = len(self.ids), self.steps.get(K - 1), self.steps.get(K)
-        return (final is not None and len(final.poses) == n
-                and (last is None or min(len(last.cmds), len(last.plans), len(last.telemetry)) == n))
+        return final is not None and final.poses is not None and (last is None or len(last.decisions) == n)
 
     def close(self) -> None:
         """Log what has arrived and close the file (its footer makes `rerun rrd verify` pass).
@@ -261,11 +260,11 @@ class Recorder:
         the final poses of step K and everything of step K-1."""
         began = time.monotonic()
         K, deadline = self.scenario.steps, began + (1.0 if self.finished == "done" else 0.05)
-        while time.monotonic() < deadline and not self._complete(K):
-            item = self.inbox.get(0.02)
-            while item is not None and time.monotonic() < deadline:
-                self._handle(item)
-                item = self.inbox.get(0)
+        while True:
+            self._take(lambda: time.monotonic() < deadline)
+            if time.monotonic() >= deadline or self._complete(K):
+                break
+            time.sleep(0.02)
         pending = len(self.steps)
         try:
             self._flush_ready(final=True)
