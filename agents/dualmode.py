@@ -28,10 +28,9 @@ import numpy as np
 from agents.formation import SetPoint
 from agents.geometry import cartesian_error
 from agents.mpc import FormationOCP, MPCParams, OCPResult, q_norm2
-from agents.plans import initial_plan, leader_input, shift_plan
-from agents.terminal import rollout_terminal, terminal_input
+from agents.plans import initial_plan, shift_plan
+from agents.terminal import TerminalFunctions
 from agents.types import Decision, Observation
-from world.model import rollout_poses
 
 
 class MPCController:
@@ -49,6 +48,8 @@ class MPCController:
         self.law = terminal_law
         self.ocp = ocp if ocp is not None else FormationOCP(dt=dt, setpoint=setpoint, params=params)
         self._plan = initial_plan(params.horizon)  # u_hat_j(.; k)
+        self.terminal = None if terminal_law is None else TerminalFunctions(
+            terminal_law, bounds=params.bounds, horizon=params.horizon, leader_horizon=params.horizon)
         self._memory = None if terminal_law is None else terminal_law.initial_memory()
 
     def in_terminal_region(self, x_e) -> bool:
@@ -63,23 +64,18 @@ class MPCController:
             decision = self._terminal_step(q_i, q_j, leader_plan)
         else:
             decision = self._mpc_step(q_i, q_j, leader_plan)
-        if self.law is not None:
-            self._memory = self.law.memory_after(q_i, q_j, decision.u)
+        if self.terminal is not None:
+            self._memory = self.terminal.memory_after(q_i, q_j, decision.u)
         self._plan = decision.plan
         return decision
 
     def _terminal_step(self, q_i, q_j, leader_plan) -> Decision:
-        u, status = terminal_input(
-            self.law, q_i=q_i, q_j=q_j, u_i=leader_plan[0], memory=self._memory, bounds=self.params.bounds
-        )
-        plan = rollout_terminal(
-            self.law, q_i=q_i, q_j=q_j, u_now=u, leader_plan=leader_plan,
-            bounds=self.params.bounds, dt=self.dt, horizon=self.horizon,
-        )
+        u, status = self.terminal.control(q_i, q_j, self._memory, leader_plan[0])
+        plan = self.terminal.rollout(q_i, q_j, u, leader_plan)
         return Decision(u=u, plan=plan, mode="terminal", status=status)
 
     def _mpc_step(self, q_i, q_j, leader_plan) -> Decision:
-        p = FormationOCP.parameters(q_j, q_i, leader_plan)
+        p = self.ocp.parameters(q_j, q_i, leader_plan)
         tol = FormationOCP.FEASIBILITY_TOL
         candidate = self.params.bounds.clip(self._plan)
         cand_cost, cand_excess, _ = self.ocp.evaluate(candidate, p)
@@ -102,13 +98,6 @@ class MPCController:
 
     def _tail(self, q_i, q_j, leader_plan, used) -> np.ndarray:
         """u_j^T(k+H) at the predicted state x_e(k+H) (step 2c); the last input without a terminal law."""
-        if self.law is None:
+        if self.terminal is None:
             return used[-1]
-        H = self.horizon
-        Q_j = np.vstack([q_j, rollout_poses(q_j, used, self.dt)])  # q_j(k .. k+H)
-        Q_i = np.vstack([q_i, rollout_poses(q_i, leader_plan, self.dt)])
-        memory = self.law.memory_after(Q_i[H - 1], Q_j[H - 1], used[H - 1])
-        u, _ = terminal_input(
-            self.law, q_i=Q_i[H], q_j=Q_j[H], u_i=leader_input(leader_plan, H), memory=memory, bounds=self.params.bounds
-        )
-        return u
+        return self.terminal.tail(q_i, q_j, used, leader_plan)

@@ -20,8 +20,8 @@ multiplier, the solution is the hard one (s = 0); when it is not, the solver sti
 the input sequence closest to reaching X_f, which the dual-mode controller reports as mode
 "relaxed" instead of failing. The conventional MPC (no X_f) has lambda = 1 and no constraint.
 
-Solver: the Gauss-Newton SQP of agents/sqp.py (convex QPs with qrqp), built once on an SX
-graph. `formation_terms` is generic over SX/MX so the benchmark builds the very same problem
+Solver: the Gauss-Newton SQP of agents/sqp.py (convex QPs with daqp), built once on an SX
+graph and compiled to machine code. `formation_terms` is generic over SX/MX so the benchmark builds the very same problem
 in Opti + IPOPT as a baseline.
 """
 
@@ -38,7 +38,7 @@ from agents.formation import SetPoint
 from agents.geometry import cartesian_error
 from agents.sqp import GaussNewtonSQP
 from agents.types import InputBounds
-from world.buffered import Buffered
+from world.buffered import Buffered, compiled
 from world.model import rollout
 
 
@@ -86,25 +86,62 @@ def stage_cost(x_e, u, params: MPCParams):
     return float(ca.sumsqr(stage_residual(x_e, u, params)))
 
 
-def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint: SetPoint, params: MPCParams):
+def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams):
     """The problem's pieces for inputs U (2 x H), on SX, MX or numbers: the stage residuals
-    r_m (J_H = sum_m |r_m|^2), the terminal residual sqrt(Q) x_e(k+H) and X_e (3 x H)."""
+    r_m (J_H = sum_m |r_m|^2), the terminal residual sqrt(Q) x_e(k+H) and X_e (3 x H).
+    setpoint: a SetPoint, or [dx^d, dy^d] (numbers or symbols)."""
     H = params.horizon
+    xy = setpoint.cartesian if isinstance(setpoint, SetPoint) else setpoint
     Q_j = rollout(dt, H)(q_j, U)
     Q_i = rollout(dt, H)(q_i, U_i)
     residuals, errors = [], []
     for m in range(H):
-        x_e = ca.vertcat(*cartesian_error(Q_i[:, m], Q_j[:, m], setpoint.cartesian))
+        x_e = ca.vertcat(*cartesian_error(Q_i[:, m], Q_j[:, m], (xy[0], xy[1])))
         errors.append(x_e)
         residuals.append(stage_residual(x_e, U[:, m], params))
     terminal = ca.vertcat(*[math.sqrt(q) * errors[-1][n] for n, q in enumerate(params.Q)])
     return residuals, terminal, ca.horzcat(*errors)
 
 
-def formation_cost(U, q_j, q_i, U_i, *, dt: float, setpoint: SetPoint, params: MPCParams):
+def formation_cost(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams):
     """(J_H, |x_e(k+H)|_Q^2, X_e (3 x H))."""
     residuals, terminal, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=setpoint, params=params)
     return sum(ca.sumsqr(r) for r in residuals), ca.sumsqr(terminal), X_e
+
+
+def _build(dt: float, params: MPCParams):
+    """(input scale, compiled evaluation, solver) of problem (7)-(9), the set point a parameter."""
+    H = params.horizon
+    # The solver works on inputs scaled by the half-widths of U, so v and w have like sizes.
+    scale = np.tile((params.bounds.upper - params.bounds.lower) / 2.0, H)
+    U_scaled = ca.SX.sym("U_scaled", 2, H)
+    U = U_scaled * ca.DM(scale.reshape(H, 2).T)
+    q_j, q_i = ca.SX.sym("q_j", 3), ca.SX.sym("q_i", 3)
+    U_i = ca.SX.sym("U_i", 2, H)
+    xy = ca.SX.sym("setpoint", 2)
+    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy)
+    residuals, terminal, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params)
+    J = sum(ca.sumsqr(r) for r in residuals)
+    dual = params.terminal_radius is not None
+    r2 = params.terminal_radius ** 2 if dual else 0.0
+    excess = ca.sumsqr(terminal) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
+    evaluate = Buffered(compiled(ca.Function("ocp_evaluate", [ca.vec(U_scaled), p], [J, excess, X_e])))
+    lower, upper = np.tile(params.bounds.lower, H) / scale, np.tile(params.bounds.upper, H) / scale
+    if dual:
+        s = ca.SX.sym("s")
+        z = ca.vertcat(ca.vec(U_scaled), s)
+        solver = GaussNewtonSQP(
+            z=z, p=p, residuals=residuals + [s], linear_cost=params.terminal_penalty * s,
+            constraints=[(terminal, -r2 - s)], lbz=np.r_[lower, 0.0], ubz=np.r_[upper, np.inf], max_iter=params.max_iter,
+            elastic=2 * H, name="ocp_sqp",
+        )
+    else:
+        solver = GaussNewtonSQP(z=ca.vec(U_scaled), p=p, residuals=residuals, linear_cost=0, lbz=lower, ubz=upper,
+                                max_iter=params.max_iter, name="ocp_sqp")
+    return scale, evaluate, solver
+
+
+_PROBLEMS: dict[tuple, tuple] = {}
 
 
 @dataclass(frozen=True)
@@ -119,45 +156,30 @@ class OCPResult:
 
 
 class FormationOCP:
-    """Problem (7)-(9) for one follower, built once; `solve` and `evaluate` per step."""
+    """Problem (7)-(9) for one follower, built once; `solve` and `evaluate` per step.
+
+    The set point is a parameter of the problem, not a constant of its graph, so followers
+    with the same dt, H, Q, R, U and X_f share one compiled problem (world/buffered.py)."""
 
     # A terminal constraint counts as met up to this excess in |x|_Q^2.
     FEASIBILITY_TOL = 1e-6
 
     def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams):
         self.params = params
-        H = params.horizon
-        # The solver works on inputs scaled by the half-widths of U, so v and w have like sizes.
-        self._scale = np.tile((params.bounds.upper - params.bounds.lower) / 2.0, H)
-        U_scaled = ca.SX.sym("U_scaled", 2, H)
-        U = U_scaled * ca.DM(self._scale.reshape(H, 2).T)
-        q_j, q_i = ca.SX.sym("q_j", 3), ca.SX.sym("q_i", 3)
-        U_i = ca.SX.sym("U_i", 2, H)
-        p = ca.vertcat(q_j, q_i, ca.vec(U_i))
-        residuals, terminal, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=setpoint, params=params)
-        J = sum(ca.sumsqr(r) for r in residuals)
-        dual = params.terminal_radius is not None
-        r2 = params.terminal_radius ** 2 if dual else 0.0
-        excess = ca.sumsqr(terminal) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
-        self._evaluate = Buffered(ca.Function("evaluate", [ca.vec(U_scaled), p], [J, excess, X_e]))
-        lower, upper = np.tile(params.bounds.lower, H) / self._scale, np.tile(params.bounds.upper, H) / self._scale
-        if dual:
-            s = ca.SX.sym("s")
-            z = ca.vertcat(ca.vec(U_scaled), s)
-            self._solver = GaussNewtonSQP(
-                z=z, p=p, residuals=residuals + [s], linear_cost=params.terminal_penalty * s,
-                constraints=[(terminal, -r2 - s)], lbz=np.r_[lower, 0.0], ubz=np.r_[upper, np.inf], max_iter=params.max_iter,
-                elastic=2 * H,
-            )
-        else:
-            self._solver = GaussNewtonSQP(
-                z=ca.vec(U_scaled), p=p, residuals=residuals, linear_cost=0,
-                lbz=lower, ubz=upper, max_iter=params.max_iter,
-            )
+        self.setpoint = np.array(setpoint.cartesian, dtype=np.float64)
+        key = (dt, params)
+        if key not in _PROBLEMS:  # one per process for every follower with this dt, H, Q, R, U, X_f
+            _PROBLEMS[key] = _build(dt, params)
+        self._scale, self._evaluate, self._solver = _PROBLEMS[key]
+        self._p = np.zeros(6 + 2 * params.horizon + 2)
+        self._p[-2:] = self.setpoint
 
-    @staticmethod
-    def parameters(q_j, q_i, leader_plan) -> np.ndarray:
-        return np.r_[np.asarray(q_j, dtype=np.float64), np.asarray(q_i, dtype=np.float64), np.asarray(leader_plan).ravel()]
+    def parameters(self, q_j, q_i, leader_plan) -> np.ndarray:
+        """p = [q_j(k), q_i(k), u_hat_i(k .. k+H-1; k), F^d] (a new array)."""
+        p = self._p
+        p[0:3], p[3:6] = q_j, q_i
+        p[6:-2] = np.ravel(leader_plan)
+        return p.copy()
 
     def evaluate(self, plan: np.ndarray, p: np.ndarray) -> tuple[float, float, np.ndarray]:
         """(J_H, terminal excess, predicted errors (H, 3)) of an input sequence (H, 2)."""

@@ -68,7 +68,7 @@ class Agent:
         self.finished: str | None = None  # "done" or "abort: ..."
         self.world_vanished_at: float | None = None
         self.shifted_in_a_row = 0
-        self.controller_cpu_s = 0.0
+        self.controller_s = 0.0  # wall time in the controller
         self.stalls = {s.step: s.seconds for s in scenario.faults.stalls if s.robot == robot_id}
         self._pose_seen_at: float | None = None
         self._links: dict[str, FaultyLink] = {}
@@ -152,8 +152,8 @@ class Agent:
             return self._loop()
         finally:
             token.undeclare()
-            self.log.info("cpu %.3f s (controller %.3f s) over %d steps; rejected %s",
-                          time.process_time(), self.controller_cpu_s, self.k, self.rejections.nonzero())
+            self.log.info("cpu %.3f s; %.3f s (wall) in the controller over %d steps; rejected %s",
+                          time.process_time(), self.controller_s, self.k, self.rejections.nonzero())
 
     def _loop(self) -> str:
         last_progress = time.monotonic()
@@ -164,6 +164,8 @@ class Agent:
                 item = self.inbox.get(0)
             if self.finished is not None:
                 return self.finished
+            if self.world_vanished_at is not None and self.scenario.steps in self.poses:
+                return "done"  # the world's final pose is in: its "done" can only follow (or was overtaken)
             if self.world_vanished_at is not None and time.monotonic() - self.world_vanished_at > self.WORLD_GRACE:
                 return "abort: the world's liveliness token vanished (world or router lost)"
             if self._try_step():
@@ -205,11 +207,11 @@ class Agent:
         if k in self.stalls:
             time.sleep(self.stalls.pop(k))  # test double: a control loop that hangs inside a step
         q_j = np.array(pose.pose)
-        started, cpu0 = time.perf_counter(), time.process_time()
+        started = time.perf_counter()
         obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan)
         decision = self.controller.step(obs)
         step_ms = (time.perf_counter() - started) * 1e3
-        self.controller_cpu_s += time.process_time() - cpu0
+        self.controller_s += step_ms * 1e-3
         self._publish(k, q_j, obs, decision, plan_source, step_ms)
         self.k += 1
         self._pose_seen_at = None

@@ -13,7 +13,7 @@ Eq. (12) sets e'' = -2 K e' - K^2 e - beta1 sgn(e), K = diag(k1, k2):
 
     u = g^-1 ( h v_j^2 - 2 K e' - K^2 e - beta1 sgn(e) ).
 
-Corrections to the extracted text (checked by `tests/test_robust.py` against finite
+Corrections to the extracted text (checked by tests/test_controllers_math.py against finite
 differences of the model): the damping term is -2 K e' (the text reads -2 K e), and the
 second entry of h carries a factor 2 that the text drops.
 
@@ -26,8 +26,12 @@ Choices where the paper is silent:
   residual error of order eps under persistent leader motion.
 - The extension is integrated once per step: v_j(k) = v_j(k-1) + a_j(k) dt, with g evaluated
   at v_j(k-1). The caller saturates the result to U; the saturated v_j is the state carried on.
-- g is singular at v_j = 0 (Remark 4.11): then the law returns status "singular" and holds
-  v_j with w_j = 0, rather than dividing by zero.
+- g is singular at v_j = 0 (Remark 4.11): then the law reports "singular" and holds v_j with
+  w_j = 0, rather than dividing by zero.
+
+The law is written once, on CasADi symbols (`symbolic`); agents/terminal.py compiles it, alone
+and inside the closed-loop rollouts of the Algorithm's steps 2b-2c. Its memory is a vector
+[v_j(k-1), e(k-1), has e(k-1)].
 """
 
 from __future__ import annotations
@@ -35,10 +39,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from agents.formation import SetPoint
-from agents.geometry import polar_error, separation_bearing
+from agents.geometry import _ops, polar_error, separation_bearing, wrap
+from agents.terminal import TerminalLaw
 
 # |v_j| below this makes g numerically singular (det g = v_j / l).
 SINGULAR_SPEED = 1e-6
@@ -53,58 +59,52 @@ class RobustParams:
     v0: float
 
 
-@dataclass(frozen=True)
-class RobustMemory:
-    """What the law carries between steps: the extension's state v_j and the last measured e."""
-
-    v: float
-    e_prev: tuple[float, float] | None
-
-
-def error_dynamics(gamma: float, l_ij: float, v_j: float) -> tuple[np.ndarray, np.ndarray]:
-    """(g, h) of e'' = g [a_j, w_j] - h v_j^2 with the leader at rest."""
-    c, s = math.cos(gamma), math.sin(gamma)
-    g = np.array([[-c, -v_j * s], [s / l_ij, -v_j * c / l_ij]])
-    h = np.array([s * s / l_ij, 2.0 * s * c / (l_ij * l_ij)])
-    return g, h
+def error_dynamics(gamma, l_ij, v_j):
+    """(g, h) of e'' = g [a_j, w_j] - h v_j^2 with the leader at rest; numbers give numpy
+    arrays, CasADi symbols nested lists."""
+    m = _ops(gamma, l_ij, v_j)
+    c, s = m.cos(gamma), m.sin(gamma)
+    g = [[-c, -v_j * s], [s / l_ij, -v_j * c / l_ij]]
+    h = [s * s / l_ij, 2.0 * s * c / (l_ij * l_ij)]
+    return (np.array(g), np.array(h)) if m is math else (g, h)
 
 
-class RobustFormationLaw:
+class RobustFormationLaw(TerminalLaw):
     """u_j = robust(q_i, q_j; memory): measured poses only, no leader velocity."""
 
     name = "robust"
     needs_leader_input = False
+    MEMORY = 4  # [v_j(k-1), e_l(k-1), e_eta(k-1), 1 if e(k-1) was measured]
 
     def __init__(self, params: RobustParams, setpoint: SetPoint, *, dt: float):
         self.params = params
-        self.polar_setpoint = setpoint.polar
+        self.setpoint = np.array(setpoint.polar, dtype=np.float64)  # [l^d, eta^d]
         self.dt = dt
-        self._gain = np.array([params.k1, params.k2])
-        self._eps = np.array(params.boundary_layer, dtype=np.float64)
 
-    def initial_memory(self) -> RobustMemory:
-        return RobustMemory(v=self.params.v0, e_prev=None)
+    def initial_memory(self) -> np.ndarray:
+        return np.array([self.params.v0, 0.0, 0.0, 0.0])
 
-    def memory_after(self, q_i, q_j, u_applied) -> RobustMemory:
-        e = polar_error(q_i, q_j, self.polar_setpoint)
-        return RobustMemory(v=float(u_applied[0]), e_prev=(float(e[0]), float(e[1])))
+    def memory(self, *, v: float, e_prev: tuple[float, float] | None) -> np.ndarray:
+        return np.array([v, 0.0, 0.0, 0.0] if e_prev is None else [v, e_prev[0], e_prev[1], 1.0])
 
-    def control(self, q_i, q_j, memory: RobustMemory) -> tuple[np.ndarray, str]:
-        v_j = memory.v
+    def memory_symbolic(self, q_i, q_j, u_applied, setpoint):
+        e = polar_error(q_i, q_j, (setpoint[0], setpoint[1]))
+        return ca.vertcat(u_applied[0], e[0], e[1], 1.0)
+
+    def symbolic(self, q_i, q_j, memory, u_i, setpoint):
+        """(u = [v_j(k), w_j(k)], singular) on CasADi symbols; u_i is not used."""
+        p, dt = self.params, self.dt
+        v_j = memory[0]
         l_ij, eta_ij = separation_bearing(q_i, q_j)
-        if abs(v_j) < SINGULAR_SPEED or l_ij < SINGULAR_SPEED:
-            return np.array([v_j, 0.0]), "singular"
-        e = np.array(polar_error(q_i, q_j, self.polar_setpoint), dtype=np.float64)
-        if memory.e_prev is None:
-            e_dot = np.zeros(2)
-        else:
-            de = e - np.array(memory.e_prev)
-            de[1] = math.remainder(de[1], 2.0 * math.pi)  # eta error is an angle
-            e_dot = de / self.dt
-        g, h = error_dynamics(float(eta_ij + q_i[2] - q_j[2]), float(l_ij), v_j)
-        k = self._gain
-        rhs = h * v_j * v_j - 2.0 * k * e_dot - k * k * e - self.params.beta1 * np.tanh(e / self._eps)
-        det = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]  # = v_j / l_ij
-        a_j = (g[1, 1] * rhs[0] - g[0, 1] * rhs[1]) / det
-        w_j = (g[0, 0] * rhs[1] - g[1, 0] * rhs[0]) / det
-        return np.array([v_j + a_j * self.dt, w_j]), "ok"
+        e = ca.vertcat(*polar_error(q_i, q_j, (setpoint[0], setpoint[1])))
+        de = e - memory[1:3]
+        e_dot = ca.if_else(memory[3] > 0.5, ca.vertcat(de[0], wrap(de[1])) / dt, ca.DM.zeros(2))  # eta's error is an angle
+        g, h = error_dynamics(eta_ij + q_i[2] - q_j[2], l_ij, v_j)
+        k = ca.DM([p.k1, p.k2])
+        rhs = ca.vertcat(*h) * v_j * v_j - 2.0 * k * e_dot - k * k * e - p.beta1 * ca.tanh(e / ca.DM(p.boundary_layer))
+        det = g[0][0] * g[1][1] - g[0][1] * g[1][0]  # = v_j / l_ij
+        a_j = (g[1][1] * rhs[0] - g[0][1] * rhs[1]) / det
+        w_j = (g[0][0] * rhs[1] - g[1][0] * rhs[0]) / det
+        singular = ca.logic_or(ca.fabs(v_j) < SINGULAR_SPEED, l_ij < SINGULAR_SPEED)
+        u = ca.if_else(singular, ca.vertcat(v_j, 0.0), ca.vertcat(v_j + a_j * dt, w_j))
+        return u, singular

@@ -15,18 +15,20 @@ Choice (the paper is silent): the offset point's set point is the follower's slo
 d along the leader's heading, [dx^d + d, dy^d] in the leader's frame, so that in formation
 (theta_j = theta_i) the axle point a_j sits exactly on the slot [dx^d, dy^d].
 The law needs the leader's velocity (v_i, w_i): it takes u_hat_i(k; k), the first input of
-the plan the leader transmitted.
+the plan the leader transmitted. It is memoryless, and written once on CasADi symbols
+(agents/terminal.py compiles it).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from agents.formation import SetPoint
-from agents.geometry import cartesian_to_polar, separation_bearing, wrap
+from agents.geometry import _ops, cartesian_to_polar, separation_bearing, wrap
+from agents.terminal import TerminalLaw
 
 
 @dataclass(frozen=True)
@@ -36,36 +38,41 @@ class SBCParams:
     d: float
 
 
-def offset_point(q_j, d: float) -> tuple[float, float]:
-    """p_j = a_j + d (cos theta_j, sin theta_j)."""
-    return q_j[0] + d * math.cos(q_j[2]), q_j[1] + d * math.sin(q_j[2])
+def offset_point(q_j, d: float):
+    """p_j = a_j + d (cos theta_j, sin theta_j), on numbers or symbols."""
+    m = _ops(q_j[2])
+    return q_j[0] + d * m.cos(q_j[2]), q_j[1] + d * m.sin(q_j[2])
 
 
-class SeparationBearingLaw:
+class SeparationBearingLaw(TerminalLaw):
     """u_j = SBC(q_i, q_j, u_i); memoryless."""
 
     name = "sbc"
     needs_leader_input = True
+    MEMORY = 0
 
     def __init__(self, params: SBCParams, setpoint: SetPoint, *, dt: float):
         self.params = params
         self.l_d, self.eta_d = cartesian_to_polar(setpoint.dx + params.d, setpoint.dy)
+        self.setpoint = np.array([self.l_d, self.eta_d])  # of the offset point
+        self.dt = dt
 
-    def initial_memory(self):
-        return None
+    def initial_memory(self) -> np.ndarray:
+        return np.zeros(0)
 
-    def memory_after(self, q_i, q_j, u_applied):
-        return None
+    def memory_symbolic(self, q_i, q_j, u_applied, setpoint):
+        return ca.SX(0, 1)
 
-    def control(self, q_i, q_j, memory, *, leader_input) -> tuple[np.ndarray, str]:
+    def symbolic(self, q_i, q_j, memory, u_i, setpoint):
+        """(u = [v_j, w_j], singular = 0) on CasADi symbols."""
         k1, k2, d = self.params.k1, self.params.k2, self.params.d
-        v_i, w_i = float(leader_input[0]), float(leader_input[1])
+        v_i, w_i = u_i[0], u_i[1]
         l_ij, eta_ij = separation_bearing(q_i, offset_point(q_j, d))
         gamma = eta_ij + q_i[2] - q_j[2]
-        s = k1 * (self.l_d - l_ij)
-        b = k2 * float(wrap(self.eta_d - eta_ij))
+        s = k1 * (setpoint[0] - l_ij)
+        b = k2 * wrap(setpoint[1] - eta_ij)
         dtheta = q_i[2] - q_j[2]
         turn = l_ij * (b + w_i)
-        v_j = s * math.cos(gamma) - turn * math.sin(gamma) + v_i * math.cos(dtheta)
-        w_j = (s * math.sin(gamma) + turn * math.cos(gamma) + v_i * math.sin(dtheta)) / d
-        return np.array([v_j, w_j]), "ok"
+        v_j = s * ca.cos(gamma) - turn * ca.sin(gamma) + v_i * ca.cos(dtheta)
+        w_j = (s * ca.sin(gamma) + turn * ca.cos(gamma) + v_i * ca.sin(dtheta)) / d
+        return ca.vertcat(v_j, w_j), ca.SX(0)

@@ -6,6 +6,7 @@ single-process reference runner and in a robot's own process.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,8 +30,13 @@ class InputBounds:
         return np.array([self.v_max, self.w_max])
 
     def clip(self, u: np.ndarray) -> np.ndarray:
-        """Saturate inputs (..., 2) to U."""
-        return np.clip(np.asarray(u, dtype=np.float64), self.lower, self.upper)
+        """Saturate inputs (..., 2) to U (a new array)."""
+        lower, upper = self._box
+        return np.minimum(np.maximum(np.asarray(u, dtype=np.float64), lower), upper)
+
+    @functools.cached_property
+    def _box(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.lower, self.upper
 
     def contains(self, u: np.ndarray) -> bool:
         u = np.asarray(u, dtype=np.float64)

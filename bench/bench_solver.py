@@ -54,6 +54,9 @@ class OptiIpoptOCP:
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
         self._opti, self._U = opti, U
 
+    def parameters(self, q_j, q_i, leader_plan):
+        return self._exact.parameters(q_j, q_i, leader_plan)
+
     def evaluate(self, plan, p):
         return self._exact.evaluate(plan, p)
 
@@ -62,7 +65,7 @@ class OptiIpoptOCP:
         opti = self._opti
         opti.set_value(self._q_j, p[:3])
         opti.set_value(self._q_i, p[3:6])
-        opti.set_value(self._U_i, np.asarray(p[6:]).reshape(H, 2).T)
+        opti.set_value(self._U_i, np.asarray(p[6:6 + 2 * H]).reshape(H, 2).T)  # then the set point, a constant here
         start = time.perf_counter()
         try:
             sol = opti.solve()
@@ -80,6 +83,9 @@ class Recording:
 
     def __init__(self, ocp, problems: list):
         self._ocp, self._problems = ocp, problems
+
+    def parameters(self, q_j, q_i, leader_plan):
+        return self._ocp.parameters(q_j, q_i, leader_plan)
 
     def evaluate(self, plan, p):
         return self._ocp.evaluate(plan, p)

@@ -28,4 +28,5 @@ def build_controller(scenario: Scenario, robot_id: str):
         return ScriptController(robot.script, dt=dt, horizon=scenario.plan_length(robot_id))
     if robot.controller in ("mpc", "dual-mode"):
         return MPCController(dt=dt, setpoint=robot.setpoint, params=robot.mpc, terminal_law=terminal_law(robot, dt))
-    return FeedbackController(terminal_law(robot, dt), bounds=robot.limits, dt=dt, horizon=scenario.plan_length(robot_id))
+    return FeedbackController(terminal_law(robot, dt), bounds=robot.limits, dt=dt, horizon=scenario.plan_length(robot_id),
+                              leader_horizon=scenario.plan_length(robot.leader))

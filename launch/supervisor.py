@@ -18,6 +18,12 @@ from pathlib import Path
 from protocol.process import PARENT_ENV, STOP_EXIT_CODES
 
 
+# One thread per numeric library: a fleet runs dozens of processes on a few cores, so BLAS and
+# OpenMP thread pools only add threads that compete for them (the problems are tiny). The
+# caller's own settings win.
+CHILD_ENV = {k: os.environ.get(k, "1") for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -83,7 +89,7 @@ class Supervisor:
     def start(self, name: str, args: list[str]) -> Child:
         log_path = self.run_dir / f"{name}.log"
         with open(log_path, "wb") as log:
-            env = {**os.environ, PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+            env = {**os.environ, **CHILD_ENV, PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
             process = subprocess.Popen(
                 [sys.executable, "-m", "launch.cli", *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 env=env, start_new_session=True,  # our own signals only: the launcher decides the order

@@ -32,6 +32,9 @@ def check_name(name: str, what: str) -> str:
     return name
 
 
+_PARSED: dict[tuple[str, str], tuple] = {}
+
+
 @dataclass(frozen=True)
 class Keys:
     run: str
@@ -77,7 +80,16 @@ class Keys:
 
     def parse(self, key: str) -> tuple[str, str] | None:
         """(family, subject) of a data key of this run: ("pose", robot), ("poses", "world"),
-        ("clock", "world"), ("decision", robot); None for anything else."""
+        ("clock", "world"), ("decision", robot); None for anything else. (A process meets the
+        same few keys over and over: the answers are kept.)"""
+        known = _PARSED.get((self.run, key))
+        if known is None:
+            if len(_PARSED) > 100_000:  # keys of a flood of garbage: do not keep them all
+                _PARSED.clear()
+            known = _PARSED[(self.run, key)] = (self._parse(key),)
+        return known[0]
+
+    def _parse(self, key: str) -> tuple[str, str] | None:
         parts = key.split("/")
         if len(parts) < 4 or parts[0] != ROOT or parts[1] != self.run:
             return None

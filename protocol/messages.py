@@ -219,10 +219,10 @@ def _array(value, name: str, rows: int, cols: int) -> np.ndarray:
         raise MessageError("value", f"{name} must be bin (little-endian float64), got {type(value).__name__}")
     if len(value) != 8 * rows * cols:
         raise MessageError("shape", f"{name} has {len(value)} bytes, expected {rows} x {cols} float64")
-    array = np.frombuffer(value, dtype="<f8").reshape(rows, cols)
+    array = np.frombuffer(value, dtype="<f8")
     if not np.isfinite(array).all():
         raise MessageError("finite", f"{name} has non-finite entries")
-    return array
+    return array.reshape(rows, cols)
 
 
 def _counts(value, name: str) -> dict[str, int]:

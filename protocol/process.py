@@ -116,3 +116,27 @@ def instance_id() -> str:
     """A random id for this process's liveliness token: a second process with the same role
     and id gets another token key and cannot mask this one."""
     return secrets.token_hex(6)
+
+
+class SchedProbe:
+    """Where a thread's wall time went, from the kernel (Linux): its CPU time and its time
+    waiting for a CPU (/proc/thread-self/schedstat, ns), and the CPU time the hypervisor took
+    from this machine (the "steal" column of /proc/stat, summed over CPUs, ms). Read once per
+    step by the world, so that a late step says whether it computed, waited for a CPU, or lost
+    the CPU to the host. Zeros where /proc has no such files."""
+
+    def __init__(self) -> None:
+        try:
+            self._thread = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self._stat = os.open("/proc/stat", os.O_RDONLY)
+        except OSError:
+            self._thread = self._stat = None
+        self._tick_ms = 1000.0 / os.sysconf("SC_CLK_TCK")
+
+    def read(self) -> tuple[int, int, float]:
+        """(cpu ns, run-queue wait ns, steal ms), cumulative."""
+        if self._thread is None:
+            return 0, 0, 0.0
+        cpu, wait, _ = os.pread(self._thread, 128, 0).split()
+        fields = os.pread(self._stat, 256, 0).split(b"\n", 1)[0].split()
+        return int(cpu), int(wait), int(fields[8]) * self._tick_ms

@@ -13,7 +13,7 @@ import pytest
 
 from agents.formation import SetPoint
 from agents.geometry import polar_error, separation_bearing, wrap
-from agents.robust import RobustFormationLaw, RobustMemory, RobustParams, error_dynamics
+from agents.robust import RobustFormationLaw, RobustParams, error_dynamics
 from agents.sbc import SBCParams, SeparationBearingLaw, offset_point
 
 
@@ -46,7 +46,7 @@ def test_sbc_linearises_l_and_eta_exactly():
     law = SeparationBearingLaw(params, SETPOINT, dt=0.05)
     q_i, u_i = np.array([3.0, 1.0, 0.4]), np.array([20.0, 0.1])
     q_j = np.array([-60.0, -80.0, 0.9])
-    u_j, status = law.control(q_i, q_j, None, leader_input=u_i)
+    u_j, status = law.control(q_i, q_j, law.initial_memory(), leader_input=u_i)
     assert status == "ok"
     h = 1e-5  # central differences: the truncation error shrinks as h^2 (1e-8 here)
 
@@ -98,7 +98,7 @@ def test_robust_law_imposes_the_closed_loop_of_12():
     gamma = eta_ij + q_i[2] - q_j[2]
     e = np.array(polar_error(q_i, q_j, SETPOINT.polar))
     e_dot = np.array([-v * math.cos(gamma), v * math.sin(gamma) / l_ij])  # kinematics, leader at rest
-    memory = RobustMemory(v=v, e_prev=tuple(e - dt * e_dot))  # so the backward difference is exact
+    memory = law.memory(v=v, e_prev=tuple(e - dt * e_dot))  # so the backward difference is exact
     u, status = law.control(q_i, q_j, memory)
     assert status == "ok"
     a, w = (u[0] - v) / dt, u[1]

@@ -49,6 +49,9 @@ class FailingOCP:
     def __init__(self, real, *, raises=False):
         self.real, self.raises = real, raises
 
+    def parameters(self, q_j, q_i, leader_plan):
+        return self.real.parameters(q_j, q_i, leader_plan)
+
     def evaluate(self, plan, p):
         return self.real.evaluate(plan, p)
 

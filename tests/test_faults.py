@@ -19,6 +19,7 @@ from fault_helpers import FleetUnderTest, session_as
 from fleet_helpers import FLEET, assert_none_left, assert_recording_closed, read_recording, summary_of, verify_recording
 from launch.supervisor import free_port
 from protocol.keys import Keys
+from world.recording import BATCH
 
 pytestmark = pytest.mark.fleet
 
@@ -191,9 +192,10 @@ def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
         assert subprocess.run([rerun, "rrd", "optimize", str(broken)], stdout=out, timeout=120).returncode == 0
     assert verify_recording(repaired).returncode == 0
     frame = read_recording(repaired, free_port())
-    steps = len(frame["/map/robots/heading:Arrows2D:origins"].dropna())
-    # logged up to the kill, less what was not yet flushed (or held back, at most LAG steps)
-    assert at_kill - 12 <= steps <= at_kill + 2, (steps, at_kill)
+    steps = len(frame["/map/robots:Arrows2D:origins"].dropna())
+    # logged up to the kill, less the rows of the batch not yet sent (under BATCH steps) and what
+    # rerun had not flushed (~200 ms: 2 steps here), and a step is logged one step after its own
+    assert at_kill - (BATCH + 2) <= steps <= at_kill + 2, (steps, at_kill)
 
 
 @pytest.mark.parametrize("target", ["launcher", "agent-3", "world", "recorder"])

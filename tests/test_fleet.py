@@ -49,7 +49,7 @@ def test_the_recording_verifies_and_holds_every_step(chain_run):
     frame = read_recording(path, free_port())
     scenario, _, _ = reference_run("paper-c-chain5")
     K, N = scenario.steps, len(scenario.robots)
-    poses = frame["/map/robots/heading:Arrows2D:origins"].dropna()
+    poses = frame["/map/robots:Arrows2D:origins"].dropna()
     assert len(poses) == K + 1  # q(0) .. q(K)
     assert all(len(row) == N for row in poses)
     # the final poses in the recording are the world's
@@ -142,7 +142,7 @@ def test_ctrl_c_stops_everything_and_keeps_the_recording(tmp_path):
     assert rc == 130, err[-2000:]  # stopped by SIGINT
     assert_recording_closed(tmp_path)
     frame = read_recording(tmp_path / "run.rrd", free_port())
-    assert len(frame["/map/robots/heading:Arrows2D:origins"].dropna()) > 5
+    assert len(frame["/map/robots:Arrows2D:origins"].dropna()) > 5
     summary = summary_of(tmp_path)
     assert summary["outcome"] == "stopped by SIGINT" and not summary["complete"]
     # the summary covers the steps that were run, with finite errors at the last one

@@ -1,9 +1,72 @@
-"""Calling a CasADi Function on numbers without per-call conversions."""
+"""Calling a CasADi Function on numbers fast: as machine code, without per-call conversions.
+
+`compiled(f)` is f as a shared library: CasADi writes C for the expression graph, the system C
+compiler builds it once into a cache that every process of the machine shares (keyed by the
+SHA-256 of the source and the flags), and `casadi.external` loads it. The C code performs the
+graph's operations one by one, in order, in IEEE double precision (no fast-math, no fused
+multiply-add), so it returns what CasADi's virtual machine returns, bit for bit (tested), at a
+tenth of the time for the SQP's linearisation (measured: README "Performance"). Without a C
+compiler, or with FLEET_COMPILE=0, it returns f itself (the virtual machine).
+
+`Buffered(f)` calls f through `Function.buffer()` on fixed numpy arrays.
+"""
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
+
+FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
+_log = logging.getLogger("fleet.compiled")
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("FLEET_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "formation-fleet")
+    return Path(root) / f"casadi-{ca.__version__}"
+
+
+def _compiler() -> str | None:
+    if os.environ.get("FLEET_COMPILE", "1") == "0":
+        return None
+    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+
+
+def compiled(function: ca.Function) -> ca.Function:
+    """`function` as compiled machine code (see the module docstring), or itself."""
+    compiler = _compiler()
+    if compiler is None:
+        return function
+    name = function.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        generator = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        generator.add(function)
+        source_path = Path(generator.generate(tmp + os.sep))
+        source = source_path.read_bytes()
+        digest = hashlib.sha256(source + " ".join(FLAGS).encode()).hexdigest()[:20]
+        directory = cache_dir()
+        directory.mkdir(parents=True, exist_ok=True)
+        library = directory / f"{name}-{digest}.so"
+        if not library.exists():
+            with open(directory / f"{name}-{digest}.lock", "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles, the others wait for it
+                if not library.exists():
+                    partial = directory / f"{library.name}.{os.getpid()}.tmp"
+                    result = subprocess.run([compiler, *FLAGS, str(source_path), "-o", str(partial), "-lm"],
+                                            capture_output=True, text=True)
+                    if result.returncode != 0:
+                        _log.warning("compiling %s failed (%s): using CasADi's virtual machine", name, result.stderr.strip()[-300:])
+                        return function
+                    os.replace(partial, library)
+    return ca.external(name, str(library))
 
 
 class Buffered:

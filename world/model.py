@@ -94,6 +94,24 @@ def _step_all(dt: float, n: int) -> ca.Function:
     return unicycle_step(dt).map(n)
 
 
+class FleetStep:
+    """`unicycle_step(dt).map(n)` on numbers, through a buffer: (poses (n, 3), inputs (n, 2)) ->
+    new poses (n, 3). Row-major (n, 3) is the column-major (3, n) CasADi expects."""
+
+    def __init__(self, dt: float, n: int):
+        self._f = Buffered(_step_all(dt, n))
+        self.n = n
+
+    def __call__(self, poses, inputs) -> np.ndarray:
+        out = self._f(np.asarray(poses, dtype=np.float64).ravel(), np.asarray(inputs, dtype=np.float64).ravel())[0]
+        return out.reshape(self.n, 3).copy()
+
+
+@functools.lru_cache(maxsize=None)
+def fleet_step(dt: float, n: int) -> FleetStep:
+    return FleetStep(dt, n)
+
+
 def step_poses(poses: np.ndarray, inputs: np.ndarray, dt: float) -> np.ndarray:
     """Integrate N robots one step: poses (N, 3), inputs (N, 2) -> (N, 3) float64.
 
@@ -101,10 +119,7 @@ def step_poses(poses: np.ndarray, inputs: np.ndarray, dt: float) -> np.ndarray:
     function, so the same inputs give the same bits.
     """
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    inputs = np.asarray(inputs, dtype=np.float64).reshape(-1, 2)
-    n = poses.shape[0]
-    out = _step_all(float(dt), n)(poses.T, inputs.T)
-    return np.array(out, dtype=np.float64).T.reshape(n, 3)
+    return fleet_step(float(dt), poses.shape[0])(poses, np.asarray(inputs, dtype=np.float64).reshape(-1, 2))
 
 
 def rollout_poses(q0: np.ndarray, plan: np.ndarray, dt: float) -> np.ndarray:
@@ -112,3 +127,21 @@ def rollout_poses(q0: np.ndarray, plan: np.ndarray, dt: float) -> np.ndarray:
     plan = np.asarray(plan, dtype=np.float64).reshape(-1, 2)
     out = rollout(float(dt), plan.shape[0])(np.asarray(q0, dtype=np.float64), plan.T)
     return np.array(out, dtype=np.float64).T.reshape(-1, 3)
+
+
+class FleetRollout:
+    """`rollout(dt, H).map(n)` on numbers, through a buffer: (q0 (n, 3), plans (n, H, 2)) ->
+    poses (n, H, 3): every robot's predicted path in one call (the recorder draws them)."""
+
+    def __init__(self, dt: float, horizon: int, n: int):
+        self._f = Buffered(rollout(dt, horizon).map(n))
+        self.shape = (n, horizon, 3)
+
+    def __call__(self, q0, plans) -> np.ndarray:
+        out = self._f(np.asarray(q0, dtype=np.float64).ravel(), np.asarray(plans, dtype=np.float64).ravel())[0]
+        return out.reshape(self.shape).copy()
+
+
+@functools.lru_cache(maxsize=None)
+def fleet_rollout(dt: float, horizon: int, n: int) -> FleetRollout:
+    return FleetRollout(dt, horizon, n)

@@ -32,7 +32,7 @@ from launch.scenario import Scenario
 from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections
 from protocol.keys import WORLD, Keys
 from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, now_ns
-from protocol.process import instance_id
+from protocol.process import SchedProbe, instance_id
 from world.model import step_poses
 
 
@@ -48,26 +48,29 @@ class World:
         self.ids = tuple(r.id for r in scenario.robots)
         self.leaders = {r.id: r.leader for r in scenario.robots}
         self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
+        self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
+        self.rejections = Rejections(log)
+        self.inbox = Inbox(self.rejections)
         self._cmd_link = None  # injected faults on the robots' commands as the world receives them
         if (link := scenario.faults.link("cmd")) is not None:
             rng = np.random.default_rng([scenario.faults.seed, *map(ord, WORLD)])
             self._cmd_link = FaultyLink(link, rng, self.inbox, DelayLine() if link.delay else None)
         self._latency_ms: dict[str, float] = {}  # of the commands applied over the last step
-        self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
-        self.rejections = Rejections(log)
-        self.inbox = Inbox(self.rejections)
         self.late = {rid: 0 for rid in self.ids}
         self.missing = {rid: 0 for rid in self.ids}
         self._cmds: dict[int, dict[str, tuple[np.ndarray, int, int]]] = {}  # step -> robot -> (u, receive ns, stamp ns)
         self._applied_steps: set[int] = set()
         self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # steps integrated without their cmd
-        self.step_latency_s: list[float] = []  # lockstep: poses of step k out -> last cmd(k) in
         self.instances: dict[tuple[str, str], set[str]] = {}  # (role, id) -> live instance ids
         self.lost: dict[str, int] = {}  # robot -> step at which its last token vanished
         self.lost_ns: dict[str, int] = {}
         self.k = 0
         self.loop_s: float | None = None
-        self.realtime_trace: list[tuple[int, int, int, int]] = []  # (k, poses out, last cmd in, deadline), ns
+        # per step: (poses out: monotonic ns, wall ns; last cmd in, deadline (real time): wall ns or 0;
+        # this thread's CPU ns and run-queue wait ns, the machine's steal ms: cumulative)
+        self.trace: list[tuple[int, int, int, int, int, int, float]] = []
+        self.ready_ns = self.start_ns = 0  # monotonic: every participant up; step 0 published
+        self._probe = SchedProbe()
         self._deadline_ns = 0
 
     # ------------------------------------------------------------ bus
@@ -162,6 +165,7 @@ class World:
                 raise WorldAbort(f"participants missing after {self.timeout:.0f} s: {missing}")
             self._drain(0.1, 0)
         self.lost.clear()
+        self.ready_ns = time.monotonic_ns()
         self.log.info("all %d robots%s are up", len(self.ids), " and " + ", ".join(self.expect) if self.expect else "")
 
     def run(self) -> np.ndarray:
@@ -182,23 +186,25 @@ class World:
         applied = None
         self._clock(0, "start")
         start = time.monotonic()
+        self.start_ns = time.monotonic_ns()
         for k in range(K):
             self.k = k
             self._publish_poses(k, poses, applied)
+            out_mono, out_wall = time.monotonic_ns(), time.time_ns()
+            cpu, wait, steal = self._probe.read()
+            deadline_ns = 0
             if self.mode == "realtime" and k == 0:
                 # step 0 waits for every robot (their first messages set up Zenoh's routes and
                 # warm their controllers), then the wall clock starts
                 inputs = self._wait_lockstep(0)
                 start = time.monotonic() - dt / self.rtf
             elif self.mode == "lockstep":
-                sent = time.perf_counter()
                 inputs = self._wait_lockstep(k)
-                self.step_latency_s.append(time.perf_counter() - sent)
             else:
-                published_ns = time.time_ns()
                 inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf)
-                arrivals = [t for _, t, _ in self._cmds.get(k, {}).values()]
-                self.realtime_trace.append((k, published_ns, max(arrivals, default=0), self._deadline_ns))
+                deadline_ns = self._deadline_ns
+            arrivals = [t for _, t, _ in self._cmds.get(k, {}).values()]
+            self.trace.append((out_mono, out_wall, max(arrivals, default=0), deadline_ns, cpu, wait, steal))
             held = inputs
             applied = inputs
             self._applied_steps.add(k)
@@ -211,14 +217,32 @@ class World:
         return poses
 
     def timing(self) -> dict:
-        """Per-run timing: steps, loop wall time, and per-step latency (lockstep) in ms."""
-        return {"mode": self.mode, "steps": len(self._applied_steps), "loop_s": self.loop_s,
-                "step_latency_ms": [round(s * 1e3, 4) for s in self.step_latency_s]
-                or [round((last - out) / 1e6, 4) for _, out, last, _ in self.realtime_trace if last],
-                "realtime_slack_ms": [round((deadline - last) / 1e6, 3) for _, _, last, deadline in self.realtime_trace if last],
-                "publish_lag_ms": [round((out - (deadline - int(self.scenario.dt / self.rtf * 1e9))) / 1e6, 3)
-                                   for _, out, _, deadline in self.realtime_trace],
-                "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()}}
+        """Per-run timing (timing.json), one entry per step k = 0 .. steps-1:
+        published_ns   monotonic time the poses of step k were out
+        latency_ms     from then to the last cmd(k) received (None if none came)
+        slack_ms       real time: deadline minus the last cmd's arrival (negative: late)
+        lag_ms         real time: how late the poses went out against the wall-clock schedule
+        world_cpu_ms, world_wait_ms, steal_ms: over the step, the world's main thread on a CPU
+                       and waiting for one, and the CPU time the host took from this machine
+        ready_ns, start_ns: monotonic times every participant was up and step 0 went out."""
+        period_ns = int(self.scenario.dt / self.rtf * 1e9)
+        rows = list(zip(self.trace, self.trace[1:] + [None]))
+        realtime = self.mode == "realtime"
+
+        def delta(row, after, i):
+            return None if after is None else round((after[i] - row[i]) / (1e6 if i < 6 else 1.0), 3)
+        return {
+            "mode": self.mode, "steps": len(self._applied_steps), "loop_s": self.loop_s,
+            "ready_ns": self.ready_ns, "start_ns": self.start_ns,
+            "published_ns": [row[0] for row, _ in rows],
+            "latency_ms": [round((row[2] - row[1]) / 1e6, 4) if row[2] else None for row, _ in rows],
+            "slack_ms": [round((row[3] - row[2]) / 1e6, 3) if realtime and row[3] and row[2] else None for row, _ in rows],
+            "lag_ms": [round((row[1] - (row[3] - period_ns)) / 1e6, 3) if realtime and row[3] else None for row, _ in rows],
+            "world_cpu_ms": [delta(row, after, 4) for row, after in rows],
+            "world_wait_ms": [delta(row, after, 5) for row, after in rows],
+            "steal_ms": [delta(row, after, 6) for row, after in rows],
+            "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()},
+        }
 
     def _wait_lockstep(self, k: int) -> np.ndarray:
         deadline = time.monotonic() + self.timeout
