@@ -93,28 +93,12 @@ APPEARED = object()  # Inbox payloads of liveliness events
 VANISHED = object()
 
 
-import os as _os
-_STYLE = _os.environ.get("FLEET_CALLBACK", "direct")
-
-
 def _direct(callback):
     """A subscriber callback that runs on Zenoh's receiving thread itself. Zenoh's default for a
-    Python callback is one Python thread per subscriber, fed by a channel: every message would
-    then cost one more thread wake-up (measured: README "Performance"). Callbacks given here
-    only stash what they receive, so running them in place is safe."""
-    if _STYLE == "indirect":
-        return callback
-    if _STYLE == "keep":
-        import ctypes
-        kept = set()
-
-        def keeping(sample):
-            tid = threading.get_ident()
-            if tid not in kept:
-                kept.add(tid)
-                ctypes.pythonapi.PyGILState_Ensure()
-            callback(sample)
-        return zenoh.handlers.Callback(keeping, indirect=False)
+    Python callback is one Python thread per subscriber, fed by a channel (one more thread
+    wake-up per message). Callbacks given here only stash what they receive, so running them in
+    place is safe. (Measured on a 64-robot fleet, the two cost the same within the noise:
+    README "Performance".)"""
     return zenoh.handlers.Callback(callback, indirect=False)
 
 
