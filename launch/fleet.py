@@ -174,17 +174,19 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode, "secure": security is not None,
                     "observer": str(security.observer_config) if security else None}
         (run_dir / "run.json").write_text(json.dumps(run_info) + "\n")  # for observers: written once the router listens
+        supervisor.start_spawner(scenario_path, overrides)  # it imports and builds while the recorder starts
         recorder = supervisor.start("recorder", ["record", *common, *auth("recorder"), "--out", str(record)])
         for r in scenario.robots:
-            supervisor.start(f"agent-{r.id}", ["agent", *common, *auth(f"robot-{r.id}"), "--robot", r.id, "--mode", mode, "--rtf", str(rtf)])
+            supervisor.start(f"agent-{r.id}", ["agent", *common, *auth(f"robot-{r.id}"), "--robot", r.id, "--mode", mode,
+                                               "--rtf", str(rtf)], fork=True)
         with client_session(endpoint, read_credentials(security.credentials["launcher"]) if security else None, client_tls) as session:
             try:
                 bus.subscribe(session)
                 world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
-                                                   "--expect", "recorder", "--timing", str(run_dir / "timing.json")])
+                                                   "--expect", "recorder", "--timing", str(run_dir / "timing.json")], fork=True)
                 outcome = watch.run(world)
                 if outcome == "done":
-                    supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder")], timeout=10.0)
+                    supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder", "spawner")], timeout=10.0)
                     supervisor.wait([recorder], timeout=30.0)
                     bus.pump(0.2)
             except Stop as stop:
@@ -224,8 +226,8 @@ def _teardown(supervisor: Supervisor, *, router: bool = True) -> None:
     itself, then (unless router=False) the router, which carried their traffic. Children that
     have ended already are skipped, so this may be called again."""
     children = supervisor.children
-    supervisor.stop([c for c in children if c.name not in ("recorder", "router")], grace=1.5)
-    supervisor.stop([c for c in children if c.name == "recorder"], grace=1.5)
+    supervisor.stop([c for c in children if c.name not in ("recorder", "router", "spawner")], grace=1.5)
+    supervisor.stop([c for c in children if c.name in ("recorder", "spawner")], grace=1.5)
     if router:
         # a router takes ~0.27 s to close even when idle (measured): 1.2 s lets its own 1 s
         # watchdog act before the SIGKILL would count it as failed
@@ -280,8 +282,8 @@ def _json_default(value):
 class Watch:
     """Follows the run: progress, and what to do when a child ends before the world's "done".
 
-    - the world or the router ends: the run is over (failed), unless the world exited 0 and
-      its "done" arrives within WORLD_DONE_GRACE (the launcher's inbox can lag behind);
+    - the world, the router or the spawner ends: the run is over (failed), unless the world
+      exited 0 and its "done" arrives within WORLD_DONE_GRACE (the launcher can lag behind);
     - any process ended by SIGINT/SIGTERM (protocol.process.STOP_EXIT_CODES) that the launcher
       did not stop: an operator stopped a piece of the fleet, so the whole fleet stops;
     - an agent dies otherwise (killed, crashed): it is restarted if the scenario says
@@ -329,13 +331,14 @@ class Watch:
             if code is None or child.pid in self._handled or child.replaced:
                 continue
             self._handled.add(child.pid)
-            if code == 0 and child is not world and child.name != "router":
+            if code == 0 and child is not world and child.name not in ("router", "spawner"):
                 continue  # it saw the world's "done" before the launcher did
             what = f"{child.name} (pid {child.pid}) {child.describe_exit()}"
             if code != 0:  # (a world that exited 0 is a failure only if its "done" never comes)
                 print(f"\n{what}; log: {child.log_path}", file=sys.stderr)
-            if child is world or child.name == "router":
-                # the agents notice by themselves (the world's token vanishes): let them exit first
+            if child is world or child.name in ("router", "spawner"):
+                # the agents notice by themselves (the world's token vanishes; the spawner's
+                # children die with it): let them exit first
                 self.supervisor.wait([c for c in self.supervisor.children if c.name.startswith("agent-")], timeout=1.5)
                 return f"failed: {what}"
             if code in STOP_EXIT_CODES and not child.stop_requested:
@@ -344,7 +347,7 @@ class Watch:
                 child.replaced = True
                 name = child.name.split(".")[0]
                 self.restarts[name] = self.restarts.get(name, 0) + 1
-                self.supervisor.start(f"{name}.{self.restarts[name]}", child.args)
+                self.supervisor.start(f"{name}.{self.restarts[name]}", child.args, fork=True)
                 print(f"restarted {name} ({self.restarts[name]} so far)", file=sys.stderr)
         return None
 

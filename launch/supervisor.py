@@ -1,12 +1,16 @@
-"""Child processes of a fleet run: started with subprocess (never fork), logged to files,
-stopped by PID (SIGTERM, a bounded wait, then SIGKILL), reaped with their resource usage.
-SIGTERM rather than SIGINT: a child still in interpreter start-up, before any handler of ours,
-then ends quietly (SIGTERM's default action) instead of printing a KeyboardInterrupt traceback."""
+"""Child processes of a fleet run: started with subprocess, or forked by the spawner
+(launch/spawner.py: a zygote that has imported everything and built the controllers, so a
+robot's process starts in milliseconds), logged to files, stopped by PID (SIGTERM, a bounded
+wait, then SIGKILL), reaped with their resource usage (by this process, or by the spawner,
+which reports each exit). SIGTERM rather than SIGINT: a child still in interpreter start-up,
+before any handler of ours, then ends quietly (SIGTERM's default action) instead of printing
+a KeyboardInterrupt traceback."""
 
 from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -42,10 +46,86 @@ def wait_for_port(port: int, timeout: float) -> bool:
     return False
 
 
+class Forked:
+    """A process the spawner forked: what `Child` needs of a Popen (pid, returncode)."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.returncode: int | None = None
+
+
+class Spawner:
+    """The zygote (launch/spawner.py) and its line protocol."""
+
+    READY_TIMEOUT = 120.0
+
+    def __init__(self, run_dir: Path, scenario_path: str, overrides: list[str]):
+        env = {**os.environ, **CHILD_ENV, PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+        args = [sys.executable, "-m", "launch.spawner", scenario_path, *[a for o in overrides for a in ("--set", o)]]
+        with open(run_dir / "spawner.log", "wb") as log:
+            self.process = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, env=env,
+                                            start_new_session=True)
+        self.exits: dict[int, dict] = {}
+        self._pending = b""
+        self._replies: list[dict] = []
+        self.ready = False
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def _read(self, timeout: float) -> None:
+        """Take the spawner's answers that are in within `timeout` seconds."""
+        out = self.process.stdout
+        readable, _, _ = select.select([out], [], [], timeout)
+        if not readable:
+            return
+        chunk = os.read(out.fileno(), 65536)
+        if not chunk:
+            raise RuntimeError("the spawner ended (see spawner.log)")
+        self._pending += chunk
+        while b"\n" in self._pending:
+            line, self._pending = self._pending.split(b"\n", 1)
+            message = json.loads(line)
+            if "exit" in message:
+                self.exits[message["exit"]] = message
+            else:
+                self._replies.append(message)
+
+    def _reply(self, key: str, timeout: float) -> dict:
+        deadline = time.monotonic() + timeout
+        while True:
+            for message in self._replies:
+                if key in message:
+                    self._replies.remove(message)
+                    return message
+            if self.process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the spawner did not answer ({key}); see spawner.log")
+            self._read(min(0.1, max(0.0, deadline - time.monotonic())))
+
+    def wait_ready(self) -> None:
+        if not self.ready:
+            self._reply("ready", self.READY_TIMEOUT)
+            self.ready = True
+
+    def fork(self, name: str, args: list[str], log_path: Path) -> Forked:
+        self.wait_ready()
+        self.process.stdin.write((json.dumps({"name": name, "args": args, "log": str(log_path)}) + "\n").encode())
+        self.process.stdin.flush()
+        return Forked(self._reply("started", 30.0)["pid"])
+
+    def poll(self) -> None:
+        if self.process.poll() is None:
+            try:
+                self._read(0.0)
+            except RuntimeError:
+                pass
+
+
 @dataclass
 class Child:
     name: str
-    process: subprocess.Popen
+    process: subprocess.Popen | Forked
     log_path: Path
     args: list[str] = field(default_factory=list)
     cpu_s: float | None = None  # user + system, known once reaped
@@ -53,6 +133,7 @@ class Child:
     killed: bool = False  # SIGKILLed after the grace period
     stop_requested: bool = False  # the supervisor asked it to stop
     replaced: bool = False  # restarted: a new instance took its place
+    forked: bool = False  # forked by the spawner, which reaps it
 
     @property
     def failed(self) -> bool:
@@ -85,16 +166,29 @@ class Supervisor:
     def __init__(self, run_dir: Path):
         self.run_dir = run_dir
         self.children: list[Child] = []
+        self.spawner: Spawner | None = None
+        self._spawner_child: Child | None = None
 
-    def start(self, name: str, args: list[str]) -> Child:
+    def start_spawner(self, scenario_path: str, overrides: list[str]) -> Child:
+        """Start the zygote; `start(..., fork=True)` then forks pieces from it."""
+        self.spawner = Spawner(self.run_dir, scenario_path, overrides)
+        self._spawner_child = self._add(Child("spawner", self.spawner.process, self.run_dir / "spawner.log"))
+        return self._spawner_child
+
+    def start(self, name: str, args: list[str], *, fork: bool = False) -> Child:
+        """A piece `fleet ARGS...`, forked by the spawner if `fork` and one runs, else a new interpreter."""
         log_path = self.run_dir / f"{name}.log"
+        if fork and self.spawner is not None:
+            return self._add(Child(name, self.spawner.fork(name, list(args), log_path), log_path, args=list(args), forked=True))
         with open(log_path, "wb") as log:
             env = {**os.environ, **CHILD_ENV, PARENT_ENV: str(os.getpid()), "PYTHONUNBUFFERED": "1"}
             process = subprocess.Popen(
                 [sys.executable, "-m", "launch.cli", *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 env=env, start_new_session=True,  # our own signals only: the launcher decides the order
             )
-        child = Child(name, process, log_path, args=list(args))
+        return self._add(Child(name, process, log_path, args=list(args)))
+
+    def _add(self, child: Child) -> Child:
         self.children.append(child)
         pids, partial = self.run_dir / "pids.json", self.run_dir / "pids.tmp"  # replaced whole: never read half-written
         partial.write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
@@ -104,6 +198,15 @@ class Supervisor:
     def poll(self, child: Child) -> int | None:
         """Reap the child if it has exited (keeping its rusage); its return code or None."""
         if child.returncode is not None:
+            return child.returncode
+        if child.forked:
+            self.spawner.poll()
+            ended = self.spawner.exits.get(child.pid)
+            if ended is None and self.spawner.process.poll() is not None:  # the spawner is gone, and with it its children
+                ended = {"code": -signal.SIGTERM, "cpu_s": None, "maxrss_mb": None}
+            if ended is not None:
+                child.process.returncode = ended["code"]
+                child.cpu_s, child.maxrss_mb = ended["cpu_s"], ended["maxrss_mb"]
             return child.returncode
         try:
             pid, status, usage = os.wait4(child.pid, os.WNOHANG)
@@ -130,19 +233,26 @@ class Supervisor:
         return [c for c in self.children if c.failed]
 
     def stop(self, children: list[Child], *, grace: float = 1.5) -> None:
-        """SIGTERM each running child, wait up to `grace` seconds, then SIGKILL the rest."""
+        """SIGTERM each running child (the spawner: close its input, on which it stops its own
+        children and exits 0), wait up to `grace` seconds, then SIGKILL the rest."""
         for child in children:
             if self.poll(child) is None:
                 child.stop_requested = True
                 try:
-                    os.kill(child.pid, signal.SIGTERM)
-                except ProcessLookupError:
+                    if child is self._spawner_child:
+                        self.spawner.process.stdin.close()
+                    else:
+                        os.kill(child.pid, signal.SIGTERM)
+                except (ProcessLookupError, BrokenPipeError, OSError):
                     pass
         if not self.wait(children, grace):
             for child in children:
                 if self.poll(child) is None:
                     child.killed = True
-                    os.kill(child.pid, signal.SIGKILL)
+                    try:
+                        os.kill(child.pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
             self.wait(children, 5.0)
 
     def resources(self) -> dict[str, dict]:

@@ -152,8 +152,14 @@ def test_a_restarted_agent_rejoins_and_its_follower_returns_to_normal(tmp_path):
     assert rc == 0, err[-2000:]
     summary = fleet.summary
     assert summary["restarts"] == {"agent-3": 1}
+    assert "3" in summary["lost_robots"] and summary["processes"]["agent-3.1"]["exit"] == "exit code 0"
+    # the new instance took over: robot 3 decided again (a fork from the spawner is back within
+    # a step or two, so its follower may not even have had to shift its plan) ...
+    telemetry_gap = summary["robots"]["3"]["missing_telemetry"]
+    assert telemetry_gap <= 10, telemetry_gap  # steps without a decision from robot 3: within a second
+    # ... and its follower ended on received plans
     runs = summary["robots"]["4"]["leader_input_runs"]
-    assert any(r[2] in ("shifted", "lost") for r in runs) and runs[-1][2] == "received", runs
+    assert runs[-1][2] == "received", runs
     assert summary["robots"]["3"]["final_error"] is not None
 
 
