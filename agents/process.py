@@ -7,8 +7,11 @@ Per step k (the Algorithm's step, see agents/dualmode.py):
                                                 u_hat_j(.; k+1) for j's followers (2d), and
                                                 telemetry (mode, J*, solve time, errors, ...)
 Only what arrives over Zenoh is used. Lockstep waits for every input of step k, so a run is
-deterministic. In lockstep the leader's Decision of step k-1 reaches the follower before the
-world's Pose(k) (the world waits for it), so a step costs the robot one wake-up.
+deterministic. A step costs the robot one wake-up: its Pose comes through a callback, while its
+leader's Decisions and the clock wait in FIFO channels (no interpreter work on Zenoh's thread,
+no wake-up) until the Pose has come; only if the leader's plan is not in yet (it normally is:
+in lockstep the world waits for it before publishing the Pose) does the robot look again,
+every POLL seconds, until it comes or its wait is over.
 
 Real time: the robot waits for its leader's plan at most `wait` seconds (wall) after its own
 pose. Then it uses the last plan it has, shifted to step k with its last input held as the
@@ -35,7 +38,7 @@ from agents.plans import initial_plan
 from agents.types import Observation
 from launch.controllers import build_controller
 from launch.scenario import Scenario
-from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections
+from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections, Tap
 from protocol.keys import WORLD, Keys
 from protocol.messages import Decision, MessageError, Pose, decode, encode, now_ns
 from protocol.process import instance_id
@@ -48,6 +51,7 @@ class AgentAbort(RuntimeError):
 class Agent:
     AHEAD = 10  # steps: messages stamped further in the future are not kept
     WORLD_GRACE = 0.25  # s: the world's "done" may arrive just after its token vanishes
+    POLL = 0.002  # s: how often to look for a leader's plan that is not in when the pose is
 
     def __init__(self, *, scenario: Scenario, robot_id: str, keys: Keys, session: zenoh.Session, log: logging.Logger,
                  mode: str = "lockstep", rtf: float = 1.0, timeout: float = 60.0):
@@ -61,7 +65,8 @@ class Agent:
         self.controller = build_controller(scenario, robot_id)
         self.leader_plan_length = scenario.plan_length(self.leader) if self.leader else None
         self.rejections = Rejections(log)
-        self.inbox = Inbox(self.rejections)
+        self.inbox = Inbox(self.rejections)  # the robot's Pose and the world's liveliness: they wake the loop
+        self.tap = Tap(self.rejections)  # the leader's decisions and the clock: read when the loop is awake
         self.k = 0  # the step this robot acts on next
         self.poses: dict[int, Pose] = {}
         self.leader_plans: dict[int, np.ndarray] = {}  # by the first step a plan covers
@@ -77,10 +82,10 @@ class Agent:
     def _declare(self):
         keys, rid = self.keys, self.robot_id
         self.inbox.subscribe(self.session, keys.pose(rid))
-        self.inbox.subscribe(self.session, keys.clock)
         self.inbox.watch_liveliness(self.session, keys.alive_role("world"))
+        self.tap.subscribe(self.session, keys.clock)
         if self.leader:
-            self.inbox.subscribe(self.session, keys.decision(self.leader))
+            self.tap.subscribe(self.session, keys.decision(self.leader))
         self.pub = self.session.declare_publisher(keys.decision(rid), congestion_control=zenoh.CongestionControl.BLOCK)
         faults = self.scenario.faults
         links = {f: faults.link(f) for f in ("pose", "plan") if faults.link(f)}
@@ -162,10 +167,12 @@ class Agent:
             while item is not None:
                 self._handle(item)
                 item = self.inbox.get(0)
+            for item in self.tap.drain():
+                self._handle(item)
+            if self.finished is None and self.scenario.steps in self.poses:
+                self.finished = "done"  # the world's final pose: its "done" follows, there is nothing left to decide
             if self.finished is not None:
                 return self.finished
-            if self.world_vanished_at is not None and self.scenario.steps in self.poses:
-                return "done"  # the world's final pose is in: its "done" can only follow (or was overtaken)
             if self.world_vanished_at is not None and time.monotonic() - self.world_vanished_at > self.WORLD_GRACE:
                 return "abort: the world's liveliness token vanished (world or router lost)"
             if self._try_step():
@@ -174,12 +181,13 @@ class Agent:
                 raise AgentAbort(f"no progress at step {self.k} for {self.timeout:.0f} s")
 
     def _timeout(self) -> float:
-        """How long to wait for the next message: until the real-time wait for the leader runs
-        out, or the world-loss grace, else long (a message or a stop ends the wait)."""
+        """How long to wait for the next wake-up: POLL while the pose is in but the leader's plan
+        is not (it waits in the tap), until the world-loss grace runs out, else long (a pose, a
+        liveliness change or a stop ends the wait)."""
         now = time.monotonic()
         waits = [1.0]
-        if self._pose_seen_at is not None and self.mode == "realtime":
-            waits.append(self._pose_seen_at + self.wait - now)
+        if self._pose_seen_at is not None:
+            waits.append(self.POLL)
         if self.world_vanished_at is not None:
             waits.append(self.world_vanished_at + self.WORLD_GRACE - now)
         return max(0.0, min(waits))

@@ -64,7 +64,7 @@ class BusRecord:
         the bus in batches, off the fleet's critical path)."""
         if wait > 0:
             time.sleep(wait)
-        for key, payload in self.tap.drain():
+        for key, payload, _ in self.tap.drain():
             self._handle(key, payload)
 
     def _handle(self, key, payload) -> None:

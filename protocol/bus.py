@@ -37,6 +37,7 @@ def zenoh_config(*, mode: str, connect: list[str] | tuple[str, ...] = (), listen
         config.insert_json5("transport/link/tls", json.dumps(tls))
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/shared_memory/enabled", "false")  # messages are small: no shared memory, no watchdog thread
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if listen:
@@ -171,8 +172,10 @@ class Tap:
         self._subscribers.append(session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.CAPACITY)))
 
     def drain(self, limit: int = 100_000):
-        """Everything received so far: (key, payload bytes) in arrival order per subscription;
-        oversized payloads are counted as rejected ("size") and skipped, never copied."""
+        """Everything received so far: (key, payload bytes, router time ns) in arrival order per
+        subscription. The time is the router's clock when it took the message in (Zenoh routers
+        stamp what they forward), or now if the sample has no stamp. Oversized payloads are
+        counted as rejected ("size") and skipped, never copied."""
         for subscriber in self._subscribers:
             for _ in range(limit):
                 sample = subscriber.try_recv()
@@ -182,7 +185,8 @@ class Tap:
                 if len(sample.payload) > MAX_PAYLOAD:
                     self._rejections.add(MessageError("size", f"payload over {MAX_PAYLOAD} bytes, dropped unread"), key)
                     continue
-                yield key, sample.payload.to_bytes()
+                stamp = sample.timestamp
+                yield key, sample.payload.to_bytes(), (stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns())
 
 
 def decode_observed(keys: Keys, robot_ids, key: str, payload: bytes, rows: dict[str, int]):

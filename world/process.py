@@ -8,9 +8,11 @@ integrate one dt with their commands u(k), repeat. Deterministic: a lockstep run
 the in-process reference bit for bit.
 
 Real time: step 0 waits for every robot's command (a start-up handshake); then step k is
-integrated at wall time t0 + (k+1) dt / rtf with the latest command of each robot received by
-then (zero-order hold). A cmd(k) that arrives after
-its step was integrated counts as late; one that never arrives counts as missing.
+integrated at wall time t0 + (k+1) dt / rtf with each robot's cmd(k) if it is in by then, else
+its latest command (zero-order hold). The decisions wait in a FIFO channel that the world reads
+once, at the deadline (no wake-up per robot); a cmd(k) that arrives after its step was
+integrated counts as late, one that never arrives as missing. (Lockstep reads them as they
+come: it waits for the last one.)
 
 Robot loss: the world watches every robot's liveliness token (keyed by instance, so a second
 process cannot mask a dead one). When a robot's last token vanishes it is lost: in real time
@@ -29,7 +31,7 @@ import numpy as np
 import zenoh
 
 from launch.scenario import Scenario
-from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections
+from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections, Tap
 from protocol.keys import WORLD, Keys
 from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, now_ns
 from protocol.process import SchedProbe, instance_id
@@ -50,7 +52,8 @@ class World:
         self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
         self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
         self.rejections = Rejections(log)
-        self.inbox = Inbox(self.rejections)
+        self.inbox = Inbox(self.rejections)  # liveliness; and the decisions in lockstep
+        self.tap = Tap(self.rejections)  # the decisions in real time, read at each deadline
         self._cmd_link = None  # injected faults on the robots' commands as the world receives them
         if (link := scenario.faults.link("cmd")) is not None:
             rng = np.random.default_rng([scenario.faults.seed, *map(ord, WORLD)])
@@ -100,11 +103,13 @@ class World:
                                          cmd_latency_ms=self._latency_ms)))
 
     def _drain(self, timeout: float, current: int) -> None:
-        """Read the inbox for up to `timeout` seconds (returns after the first item)."""
+        """Read the inbox for up to `timeout` seconds (returns after the first item), then the tap."""
         item = self.inbox.get(timeout)
         while item is not None:
             self._handle(item, current)
             item = self.inbox.get(0)
+        for item in self.tap.drain():
+            self._handle(item, current)
 
     def _handle(self, item, current: int) -> None:
         key, payload, received_ns = item
@@ -148,7 +153,7 @@ class World:
             live.add(instance)
         else:
             live.discard(instance)
-            if role == "robot" and not live and ident in self.ids:
+            if role == "robot" and not live and ident in self.ids and self.k < self.scenario.steps:
                 self.lost[ident], self.lost_ns[ident] = self.k, received_ns
                 self.log.error("robot %s lost at step %d: its liveliness token vanished", ident, self.k)
 
@@ -170,7 +175,10 @@ class World:
 
     def run(self) -> np.ndarray:
         self.inbox.watch_liveliness(self.session, self.keys.all_alive)
-        self.inbox.subscribe(self.session, self.keys.all_decisions)
+        if self.mode == "realtime":
+            self.tap.subscribe(self.session, self.keys.all_decisions)
+        else:
+            self.inbox.subscribe(self.session, self.keys.all_decisions)
         self._publishers()
         token = self.session.liveliness().declare_token(self.keys.alive("world", WORLD, instance_id()))
         try:
@@ -210,7 +218,8 @@ class World:
             self._applied_steps.add(k)
             self._latency_ms = {rid: (recv - stamp) / 1e6 for rid, (_, recv, stamp) in self._cmds.pop(k, {}).items()}
             poses = step_poses(poses, inputs, dt)
-        self._publish_poses(K, poses, applied)
+        self.k = K
+        self._publish_poses(K, poses, applied)  # the robots end on it: from here a vanishing token is no loss
         self._finish_counts(K)
         self.loop_s = time.monotonic() - start
         self._clock(K, "done")
@@ -256,23 +265,23 @@ class World:
                 missing = sorted(set(self.ids) - set(self._cmds.get(k, {})))
                 self._clock(k, "abort", f"no cmd for step {k} from {missing} within {self.timeout:.0f} s")
                 raise WorldAbort(f"no cmd for step {k} from robots {missing} within {self.timeout:.0f} s")
-            self._drain(0.5, k)
+            self._drain(0.5 if self.mode == "lockstep" else 0.005, k)  # real time: the decisions wait in the tap
         return np.array([self._cmds[k][rid][0] for rid in self.ids])
 
     def _wait_realtime(self, k: int, held: np.ndarray, deadline: float) -> np.ndarray:
-        """Integrate with the commands received by the deadline (by their receive time, so a
-        world that wakes a little late still counts what arrived in time)."""
-        deadline_ns = self._deadline_ns = time.time_ns() + int((deadline - time.monotonic()) * 1e9)
+        """Integrate with the commands that are in at the deadline (the inbox meanwhile carries
+        only liveliness events; the decisions are read from the tap once, now)."""
+        self._deadline_ns = time.time_ns() + int((deadline - time.monotonic()) * 1e9)
         while (remaining := deadline - time.monotonic()) > 0:
-            self._drain(remaining, k)
-        self._drain(0, k)  # what is already in the inbox
+            item = self.inbox.get(remaining)
+            if item is not None:
+                self._handle(item, k)
+        self._drain(0, k)  # liveliness, then every decision that is in
         got = self._cmds.get(k, {})
         inputs = held.copy()
         for n, rid in enumerate(self.ids):
-            if rid in got and got[rid][1] <= deadline_ns:
+            if rid in got:
                 inputs[n] = got[rid][0]
-            elif rid in got:
-                self.late[rid] += 1  # arrived after its deadline, while the world was catching up
             elif not self.alive(rid):
                 inputs[n] = 0.0  # a lost robot is held still until an instance of it is back
             else:

@@ -112,7 +112,7 @@ class Recorder:
 
     def _take(self, go_on) -> None:
         """Handle what the tap holds, while go_on()."""
-        for key, payload in self.tap.drain():
+        for key, payload, _ in self.tap.drain():
             self._handle(key, payload)
             if not go_on():
                 return
