@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench-solver bench-fleet venv clean
+.PHONY: demo test bench-solver bench-fleet bench-fleet-quick profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,17 @@ bench-solver: $(STAMP)
 
 bench-fleet: $(STAMP)
 	$(PY) -m bench.bench_fleet
+
+bench-fleet-quick: $(STAMP)
+	$(PY) -m bench.bench_fleet --quick
+
+# where a robot-step's CPU goes (py-spy and /proc); ARGS="--robots 64 --mode realtime"
+profile-fleet: $(STAMP)
+	$(PY) -m bench.profile_fleet $(ARGS)
+
+# 32 robots in real time for 10 minutes: late commands and memory growth (not part of make test)
+soak: $(STAMP)
+	$(PY) -m bench.soak $(ARGS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

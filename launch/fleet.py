@@ -301,11 +301,17 @@ class Watch:
         self._restart_times: list[float] = []
         self._handled: set[int] = set()
 
+    MEMORY_EVERY = 5.0  # s between samples of the children's resident memory
+
     def run(self, world) -> str:
         K = self.scenario.steps
         last_print, last_k, last_t = 0.0, 0, time.monotonic()
+        last_memory = 0.0
         while not self.bus.done:
             self.bus.pump(0.05)
+            if time.monotonic() - last_memory >= self.MEMORY_EVERY:
+                self.supervisor.sample_memory()
+                last_memory = time.monotonic()
             verdict = self._check_children(world)
             if verdict is not None:
                 # the child's last messages may still be on their way: a world that exited 0

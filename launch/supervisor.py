@@ -134,6 +134,7 @@ class Child:
     stop_requested: bool = False  # the supervisor asked it to stop
     replaced: bool = False  # restarted: a new instance took its place
     forked: bool = False  # forked by the spawner, which reaps it
+    rss_mb: list[tuple[float, float]] = field(default_factory=list)  # (monotonic s, resident MB) samples
 
     @property
     def failed(self) -> bool:
@@ -255,7 +256,31 @@ class Supervisor:
                         pass
             self.wait(children, 5.0)
 
-    def resources(self) -> dict[str, dict]:
+    def sample_memory(self) -> None:
+        """Note every running child's resident memory (from /proc, in MB)."""
+        now, page = time.monotonic(), os.sysconf("SC_PAGE_SIZE")
+        for child in self.children:
+            if child.returncode is None:
+                try:
+                    resident = int(Path(f"/proc/{child.pid}/statm").read_text().split()[1])
+                except (OSError, IndexError, ValueError):
+                    continue
+                child.rss_mb.append((now, resident * page / 2**20))
+
+    def resources(self, warm_up: float = 60.0) -> dict[str, dict]:
+        """Per child: exit, CPU, peak resident memory (kernel's rusage) and the memory samples:
+        first, after `warm_up` seconds (or halfway, in a shorter run), last, and their growth."""
         return {c.name: {"pid": c.pid, "exit": c.describe_exit(), "cpu_s": c.cpu_s, "maxrss_mb": c.maxrss_mb,
-                         "killed_after_grace": c.killed, "restarted": c.replaced,
+                         "rss_mb": _memory(c.rss_mb, warm_up), "killed_after_grace": c.killed, "restarted": c.replaced,
                          "stopped_by_launcher": c.stop_requested, "failed": c.failed} for c in self.children}
+
+
+def _memory(samples: list[tuple[float, float]], warm_up: float) -> dict | None:
+    if not samples:
+        return None
+    t0, t1 = samples[0][0], samples[-1][0]
+    warm_at = t0 + min(warm_up, (t1 - t0) / 2)
+    warm = next(mb for t, mb in samples if t >= warm_at)
+    return {"first": round(samples[0][1], 2), "after_warm_up": round(warm, 2), "last": round(samples[-1][1], 2),
+            "max": round(max(mb for _, mb in samples), 2), "growth_after_warm_up": round(samples[-1][1] - warm, 2),
+            "samples": len(samples)}

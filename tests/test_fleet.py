@@ -3,10 +3,12 @@ and a check after each run that none of them is left."""
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -80,7 +82,7 @@ def realtime_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("realtime")
     result = run_fleet(run_dir, "paper-c-chain5", "--mode", "realtime", "--set", "scenario.dt=0.1", "--set", "scenario.duration=8.0")
     assert result.returncode == 0, result.stderr[-3000:]
-    return summary_of(run_dir)
+    return {**summary_of(run_dir), "run_dir": str(run_dir)}
 
 
 def test_realtime_chain_at_dt_0_1_runs_at_wall_clock_rate(realtime_run):
@@ -90,16 +92,15 @@ def test_realtime_chain_at_dt_0_1_runs_at_wall_clock_rate(realtime_run):
     assert 7.5 < summary["wall_time"] < 12.0  # it really ran at wall-clock rate
     assert set(summary["late_commands"]) == {"1", "2", "3", "4", "5"}
     assert all(n == 0 for n in summary["missing_commands"].values()), summary["missing_commands"]
-    late = sum(summary["late_commands"].values())
-    # not a target (zero is, below): a broken real-time path makes most commands late, while the
-    # worst run measured here had 6% late (one 285 ms stall); the bound separates the two
-    assert late <= 0.10 * 5 * 80, summary["late_commands"]
 
 
-@pytest.mark.xfail(strict=False, reason="measured: in some 8 s runs (1 in 3 to 1 in 10) the whole fleet stalls once for "
-                   "50-130 ms and 1-2 commands per robot come late (README, Performance); zero is the target")
 def test_realtime_chain_at_dt_0_1_has_no_late_commands(realtime_run):
-    assert all(n == 0 for n in realtime_run["late_commands"].values()), realtime_run["late_commands"]
+    late = realtime_run["late_commands"]
+    if any(late.values()):  # say where the time went (world/process.py: timing), for the next engineer
+        timing = json.loads((Path(realtime_run["run_dir"]) / "timing.json").read_text())
+        worst = max(range(len(timing["lag_ms"])), key=lambda k: timing["lag_ms"][k] or 0.0)
+        detail = {key: timing[key][max(0, worst - 1):worst + 2] for key in ("lag_ms", "slack_ms", "world_cpu_ms", "world_wait_ms", "steal_ms")}
+        raise AssertionError(f"late commands {late}; around step {worst}: {detail}")
 
 
 def ctrl_c_realtime_chain(run_dir, ready, poll: float) -> tuple[int, str]:
@@ -169,6 +170,9 @@ class _Supervisor:
 
     def wait(self, children, timeout):
         return True
+
+    def sample_memory(self):
+        pass
 
 
 class _LateBus:
