@@ -41,7 +41,7 @@ from launch.scenario import Scenario
 from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections, Tap
 from protocol.keys import WORLD, Keys
 from protocol.messages import Decision, MessageError, Pose, decode, encode, now_ns
-from protocol.process import instance_id
+from protocol.process import instance_id, settle_memory
 
 
 class AgentAbort(RuntimeError):
@@ -161,6 +161,7 @@ class Agent:
                           time.process_time(), self.controller_s, self.k, self.rejections.nonzero())
 
     def _loop(self) -> str:
+        settle_memory()
         last_progress = time.monotonic()
         while True:
             item = self.inbox.get(self._timeout())

@@ -28,7 +28,7 @@ from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Rejections, Tap, client_session, decode_observed
 from protocol.keys import Keys
 from protocol.messages import MessageError
-from protocol.process import STOP_EXIT_CODES, Stop, install_stop_handlers, process_logger
+from protocol.process import STOP_EXIT_CODES, Stop, install_stop_handlers, process_logger, settle_memory
 
 
 class BusRecord:
@@ -184,6 +184,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
                 bus.subscribe(session)
                 world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
                                                    "--expect", "recorder", "--timing", str(run_dir / "timing.json")], fork=True)
+                settle_memory()
                 outcome = watch.run(world)
                 if outcome == "done":
                     supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder", "spawner")], timeout=10.0)

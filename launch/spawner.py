@@ -79,10 +79,11 @@ def _say(message: dict) -> None:
 
 
 def serve(scenario_path: str, overrides: list[str]) -> int:
-    from protocol.process import die_with_parent
+    from protocol.process import die_with_parent, settle_memory
 
     die_with_parent()
     _warm(scenario_path, overrides)
+    settle_memory(collect=True)  # the children inherit a frozen heap: no collection walks it again
     children: set[int] = set()
     _say({"ready": os.getpid()})
     stdin = sys.stdin.buffer

@@ -140,3 +140,40 @@ class SchedProbe:
         cpu, wait, _ = os.pread(self._thread, 128, 0).split()
         fields = os.pread(self._stat, 256, 0).split(b"\n", 1)[0].split()
         return int(cpu), int(wait), int(fields[8]) * self._tick_ms
+
+
+class GcWatch:
+    """Times the interpreter's garbage collections (gc.callbacks): the number of each generation
+    and every collection of at least `slow_ms`, as (monotonic ns, generation, ms)."""
+
+    def __init__(self, slow_ms: float = 2.0):
+        import gc
+
+        self.counts = [0, 0, 0]
+        self.slow: list[tuple[int, int, float]] = []
+        self._slow_ns, self._started = int(slow_ms * 1e6), 0
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        import time
+
+        if phase == "start":
+            self._started = time.monotonic_ns()
+            return
+        generation = info["generation"]
+        self.counts[generation] += 1
+        took = time.monotonic_ns() - self._started
+        if took >= self._slow_ns and len(self.slow) < 10_000:
+            self.slow.append((self._started, generation, round(took / 1e6, 3)))
+
+
+def settle_memory(*, collect: bool = False) -> None:
+    """After start-up: move every object made so far to the collector's permanent generation
+    (gc.freeze), so the collections of a long run never walk the imported modules and the
+    built controllers again (a full collection took 20-50 ms mid-run before, and made a step
+    late: README "Performance"). `collect` first (the spawner does, before it forks)."""
+    import gc
+
+    if collect:
+        gc.collect()
+    gc.freeze()

@@ -19,7 +19,7 @@ from fault_helpers import FleetUnderTest, session_as
 from fleet_helpers import FLEET, assert_none_left, assert_recording_closed, read_recording, summary_of, verify_recording
 from launch.supervisor import free_port
 from protocol.keys import Keys
-from world.recording import BATCH
+from world.recording import BATCH, FLUSH_S
 
 pytestmark = pytest.mark.fleet
 
@@ -183,8 +183,10 @@ def test_losing_the_world_or_the_router_stops_every_agent(tmp_path, victim):
 
 
 def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=8.0") as fleet:
-        fleet.wait_step(40)
+    # killed at step 140 (14 s): the recorder has sent at least one batch (every BATCH steps or
+    # FLUSH_S seconds) and holds the next
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=16.0") as fleet:
+        fleet.wait_step(140)
         at_kill = fleet.step
         fleet.kill("recorder")
         rc, err = fleet.finish()
@@ -199,9 +201,10 @@ def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
     assert verify_recording(repaired).returncode == 0
     frame = read_recording(repaired, free_port())
     steps = len(frame["/map/robots:Arrows2D:origins"].dropna())
-    # logged up to the kill, less the rows of the batch not yet sent (under BATCH steps) and what
-    # rerun had not flushed (~200 ms: 2 steps here), and a step is logged one step after its own
-    assert at_kill - (BATCH + 2) <= steps <= at_kill + 2, (steps, at_kill)
+    # logged up to the kill, less the rows of the batch not yet sent (at most BATCH steps, or
+    # FLUSH_S seconds: the same 100 steps here) and what rerun had not flushed (~200 ms: 2 steps)
+    lost_at_most = min(BATCH, round(FLUSH_S / 0.1)) + 2
+    assert at_kill - lost_at_most <= steps <= at_kill + 2, (steps, at_kill)
 
 
 @pytest.mark.parametrize("target", ["launcher", "agent-3", "world", "recorder"])

@@ -34,7 +34,7 @@ from launch.scenario import Scenario
 from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections, Tap
 from protocol.keys import WORLD, Keys
 from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, now_ns
-from protocol.process import SchedProbe, instance_id
+from protocol.process import GcWatch, SchedProbe, instance_id, settle_memory
 from world.model import step_poses
 
 
@@ -62,16 +62,19 @@ class World:
         self.late = {rid: 0 for rid in self.ids}
         self.missing = {rid: 0 for rid in self.ids}
         self._cmds: dict[int, dict[str, tuple[np.ndarray, int, int]]] = {}  # step -> robot -> (u, receive ns, stamp ns)
-        self._applied_steps: set[int] = set()
-        self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # steps integrated without their cmd
+        self._applied = 0  # steps integrated: 0 .. _applied - 1
+        self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # recent steps integrated without their cmd
         self.instances: dict[tuple[str, str], set[str]] = {}  # (role, id) -> live instance ids
         self.lost: dict[str, int] = {}  # robot -> step at which its last token vanished
         self.lost_ns: dict[str, int] = {}
         self.k = 0
         self.loop_s: float | None = None
-        # per step: (poses out: monotonic ns, wall ns; last cmd in, deadline (real time): wall ns or 0;
-        # this thread's CPU ns and run-queue wait ns, the machine's steal ms: cumulative)
-        self.trace: list[tuple[int, int, int, int, int, int, float]] = []
+        # per step, preallocated (a long run adds no objects): poses out (monotonic ns, wall ns),
+        # last cmd in and deadline (real time) (wall ns, or 0), this thread's CPU ns and run-queue
+        # wait ns, the machine's steal ms (cumulative)
+        self.trace = np.zeros((scenario.steps, 6), dtype=np.int64)
+        self.steal = np.zeros(scenario.steps)
+        self.gc = GcWatch()
         self.ready_ns = self.start_ns = 0  # monotonic: every participant up; step 0 published
         self._probe = SchedProbe()
         self._deadline_ns = 0
@@ -124,7 +127,7 @@ class World:
         robot = parsed[1]
         try:
             cmd = decode(payload, expect="decision", subject=robot, rows=self.plan_lengths[robot])
-            if cmd.k in self._applied_steps:
+            if cmd.k < self._applied:
                 if cmd.k in self._overdue[robot]:  # real time: it missed its deadline, and arrives now
                     self._overdue[robot].discard(cmd.k)
                     self.missing[robot] -= 1
@@ -192,6 +195,7 @@ class World:
         poses = np.array([r.pose for r in self.scenario.robots], dtype=np.float64)
         held = np.zeros((len(self.ids), 2))
         applied = None
+        settle_memory()
         self._clock(0, "start")
         start = time.monotonic()
         self.start_ns = time.monotonic_ns()
@@ -212,10 +216,11 @@ class World:
                 inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf)
                 deadline_ns = self._deadline_ns
             arrivals = [t for _, t, _ in self._cmds.get(k, {}).values()]
-            self.trace.append((out_mono, out_wall, max(arrivals, default=0), deadline_ns, cpu, wait, steal))
+            self.trace[k] = (out_mono, out_wall, max(arrivals, default=0), deadline_ns, cpu, wait)
+            self.steal[k] = steal
             held = inputs
             applied = inputs
-            self._applied_steps.add(k)
+            self._applied = k + 1
             self._latency_ms = {rid: (recv - stamp) / 1e6 for rid, (_, recv, stamp) in self._cmds.pop(k, {}).items()}
             poses = step_poses(poses, inputs, dt)
         self.k = K
@@ -235,21 +240,21 @@ class World:
                        and waiting for one, and the CPU time the host took from this machine
         ready_ns, start_ns: monotonic times every participant was up and step 0 went out."""
         period_ns = int(self.scenario.dt / self.rtf * 1e9)
-        rows = list(zip(self.trace, self.trace[1:] + [None]))
+        n = int((self.trace[:, 0] > 0).sum())  # steps run
+        out, wall, last, deadline, cpu, wait = (self.trace[:n, i] for i in range(6))
         realtime = self.mode == "realtime"
 
-        def delta(row, after, i):
-            return None if after is None else round((after[i] - row[i]) / (1e6 if i < 6 else 1.0), 3)
+        def deltas(values, scale):
+            return [round(float(d) / scale, 3) for d in np.diff(values)] + [None] if n else []
         return {
-            "mode": self.mode, "steps": len(self._applied_steps), "loop_s": self.loop_s,
+            "mode": self.mode, "steps": self._applied, "loop_s": self.loop_s,
             "ready_ns": self.ready_ns, "start_ns": self.start_ns,
-            "published_ns": [row[0] for row, _ in rows],
-            "latency_ms": [round((row[2] - row[1]) / 1e6, 4) if row[2] else None for row, _ in rows],
-            "slack_ms": [round((row[3] - row[2]) / 1e6, 3) if realtime and row[3] and row[2] else None for row, _ in rows],
-            "lag_ms": [round((row[1] - (row[3] - period_ns)) / 1e6, 3) if realtime and row[3] else None for row, _ in rows],
-            "world_cpu_ms": [delta(row, after, 4) for row, after in rows],
-            "world_wait_ms": [delta(row, after, 5) for row, after in rows],
-            "steal_ms": [delta(row, after, 6) for row, after in rows],
+            "published_ns": out.tolist(),
+            "latency_ms": [round((b - a) / 1e6, 4) if b else None for a, b in zip(wall, last)],
+            "slack_ms": [round((d - b) / 1e6, 3) if realtime and d and b else None for b, d in zip(last, deadline)],
+            "lag_ms": [round((a - (d - period_ns)) / 1e6, 3) if realtime and d else None for a, d in zip(wall, deadline)],
+            "world_cpu_ms": deltas(cpu, 1e6), "world_wait_ms": deltas(wait, 1e6), "steal_ms": deltas(self.steal[:n], 1.0),
+            "gc": {"collections": self.gc.counts, "slow": [{"ns": t, "generation": g, "ms": ms} for t, g, ms in self.gc.slow]},
             "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()},
         }
 
@@ -287,6 +292,7 @@ class World:
             else:
                 self.missing[rid] += 1  # becomes `late` if it still arrives
                 self._overdue[rid].add(k)
+                self._overdue[rid].discard(k - 100)  # a command 10 s late is gone: the set stays small
         return inputs
 
     def _finish_counts(self, K: int) -> None:

@@ -19,7 +19,7 @@ from launch.scenario import Scenario
 from protocol.bus import Rejections, Tap, decode_observed
 from protocol.keys import Keys
 from protocol.messages import MessageError
-from protocol.process import StopFlag, instance_id
+from protocol.process import StopFlag, instance_id, settle_memory
 from world.recording import Recording
 
 
@@ -97,6 +97,7 @@ class Recorder:
         for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
             self.tap.subscribe(self.session, key)
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
+        settle_memory()
         try:
             while self.finished is None:
                 self.stop.check()

@@ -17,13 +17,18 @@ Entities (every archetype carries the whole fleet at once; robots in the scenari
 Timelines: sim_time (the step's t) and wall_time (when the world published the step).
 
 Cost (measured, README "Performance"): one rr.log per entity and step costs 25-850 us from
-Python (a 64-robot LineStrips2D of circles the most); columns of 10 steps with numpy
-partition lengths cost ~20 us per entity and step.
+Python (a 64-robot LineStrips2D of circles the most); columns with numpy partition lengths
+cost ~20 us per entity and step. Memory: every chunk written adds an entry to the index that
+rerun keeps for the file's footer (~1-2 KB), so the recorder writes few, large chunks: a batch
+is sent every BATCH steps or FLUSH_S seconds, whichever comes first (a 10-minute, 32-robot run
+then grows the recorder by ~4 MB instead of ~27 MB with 10-step batches). A recorder killed
+with SIGKILL loses the batch it holds (at most BATCH steps or FLUSH_S seconds).
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import rerun as rr
@@ -37,7 +42,8 @@ MODE_COLOURS = {
     "relaxed": (240, 150, 30), "fallback": (220, 40, 40), "singular": (0, 0, 0), None: (200, 200, 200),
 }
 RADIUS = 3.0  # drawn size of a robot (the paper gives no units)
-BATCH = 10  # steps per send_columns
+BATCH = 100  # steps per send_columns, at most ...
+FLUSH_S = 10.0  # ... and at most this many seconds of wall time
 
 
 def blueprint() -> rrb.Blueprint:
@@ -80,6 +86,7 @@ class Recording:
         rr.save(path, default_blueprint=blueprint())
         self._log_static()
         self._rows: list[dict] = []
+        self._flushed_at = time.monotonic()
 
     def _log_static(self) -> None:
         names = {"errors": "{q} {f}", "formation": "{q} {f}"}
@@ -149,11 +156,12 @@ class Recording:
             "mpc/solve_ms": scalar([nan if d is None or d.solve_ms is None else d.solve_ms for d in decisions]),
             "bus/latency_ms": scalar([latency_ms.get(rid, nan) for rid in self.ids]),
         })
-        if len(self._rows) >= BATCH:
+        if len(self._rows) >= BATCH or time.monotonic() - self._flushed_at >= FLUSH_S:
             self.flush()
 
     def flush(self) -> None:
         rows, self._rows = self._rows, []
+        self._flushed_at = time.monotonic()
         if not rows:
             return
         sim = np.array([r["t"] for r in rows])
