@@ -176,7 +176,10 @@ class Agent:
                 return self.finished
             if self.world_vanished_at is not None and time.monotonic() - self.world_vanished_at > self.WORLD_GRACE:
                 return "abort: the world's liveliness token vanished (world or router lost)"
-            if self._try_step():
+            stepped = False
+            while self._try_step():  # every step that is ready (after a stall of the world, two can be)
+                stepped = True
+            if stepped:
                 last_progress = time.monotonic()
             elif time.monotonic() - last_progress > self.timeout:
                 raise AgentAbort(f"no progress at step {self.k} for {self.timeout:.0f} s")
@@ -194,12 +197,14 @@ class Agent:
         return max(0.0, min(waits))
 
     def _try_step(self) -> bool:
+        newest = max(self.poses, default=-1)
+        if self.mode == "realtime" and newest > self.k:
+            # it fell behind (it hung, or the world published two steps at once after a stall of
+            # its own): a command for an older step would come after the world integrated it, so
+            # act on the newest pose
+            self.k, self._pose_seen_at = newest, None
         if self.k not in self.poses:
-            newer = [k for k in self.poses if k > self.k]
-            if self.mode != "realtime" or not newer:
-                return False
-            self.k = max(newer)  # real time: it fell behind, act on the newest pose
-            self._pose_seen_at = None
+            return False
         if self.k >= self.scenario.steps:
             return False  # the world's final pose: nothing to decide
         k, pose = self.k, self.poses[self.k]
