@@ -7,8 +7,8 @@ in-process reference measured in the same run.
 For each N a chain of N robots like paper-c-chain5 (a scripted leader, N-1 dual-mode followers
 with the robust terminal controller, F = [-20, 0], the same U, H and gains), at dt = 0.1, is
 run in one process (the reference) and as the fleet over Zenoh through `fleet run` (router,
-world, recorder, launcher, N agents; access control on), in lockstep and in real time.
-Printed per run:
+world, recorder, launcher, N agents; access control on), in lockstep (60 s of sim time) and in
+real time (20 s; 60 s for N = 64). Printed per run:
   steps/s (lockstep) and its ratio to the reference; the world's step latency (poses of step
   k out -> the last cmd(k) in), median and p99; late and missing commands (real time);
   CPU per robot-step of every process of the fleet (router, world, recorder, launcher and
@@ -62,7 +62,7 @@ class CpuSampler:
     """CPU time (utime + stime, s) of the launcher and every child it records in pids.json,
     sampled every `period` seconds with monotonic timestamps, until stopped."""
 
-    def __init__(self, launcher_pid: int, run_dir: Path, period: float = 0.2):
+    def __init__(self, launcher_pid: int, run_dir: Path, period: float = 0.05):
         self.launcher_pid, self.run_dir, self.period = launcher_pid, run_dir, period
         self.samples: list[tuple[int, dict[str, float]]] = []  # (monotonic ns, {name: cpu s})
         self._stop = threading.Event()
@@ -101,7 +101,7 @@ class CpuSampler:
             known = [(t, cpu[name]) for t, cpu in self.samples if name in cpu]
             ts, cs = np.array([t for t, _ in known], dtype=np.float64), np.array([c for _, c in known])
             if len(ts) < 2 or ts[0] > t0 or ts[-1] < t1:
-                continue
+                raise RuntimeError(f"the CPU samples of {name} do not cover the steady window: make the run longer")
             used[name] = float(np.interp(t1, ts, cs) - np.interp(t0, ts, cs))
         assert len(times) >= 2
         return used
@@ -156,15 +156,15 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20, 32, 64])
     parser.add_argument("--modes", nargs="+", choices=["lockstep", "realtime"], default=["lockstep", "realtime"])
-    parser.add_argument("--lockstep-duration", type=float, default=20.0, help="sim time of a lockstep run (s)")
+    parser.add_argument("--lockstep-duration", type=float, default=60.0, help="sim time of a lockstep run (s)")
     parser.add_argument("--realtime-duration", type=float, default=20.0, help="wall = sim time of a real-time run (s)")
     parser.add_argument("--realtime-duration-64", type=float, default=60.0, help="the same for N >= 64")
-    parser.add_argument("--quick", action="store_true", help="N = 5, 20, 64; 5 s runs")
+    parser.add_argument("--quick", action="store_true", help="N = 5, 20, 64; 20 s lockstep, 5 s real-time runs")
     parser.add_argument("--out", type=Path, default=Path("runs") / "bench-fleet.json")
     parser.add_argument("--keep", type=Path, help="keep the runs' directories here (default: a temporary directory)")
     args = parser.parse_args(argv)
     if args.quick:
-        args.sizes, args.lockstep_duration, args.realtime_duration, args.realtime_duration_64 = [5, 20, 64], 5.0, 5.0, 5.0
+        args.sizes, args.lockstep_duration, args.realtime_duration, args.realtime_duration_64 = [5, 20, 64], 20.0, 5.0, 5.0
     rows = []
     with tempfile.TemporaryDirectory() as scratch:
         tmp = args.keep or Path(scratch)

@@ -2,7 +2,7 @@
 
     python -m bench.soak [--robots 32] [--minutes 10]
 
-bench-fleet's chain of N robots (dt = 0.1, recorder and access control on) runs in real time
+bench-fleet's chain of N robots (its leader's script repeated; dt = 0.1, recorder and access control on) runs in real time
 through `fleet run` for the given time; the run directory is kept (runs/soak-<time>/). The
 launcher samples every process's resident memory every 5 s (summary.json: processes.<name>.
 rss_mb). Printed: late and missing commands, the world's step latency, and per process its
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import time
@@ -35,7 +36,10 @@ def main(argv=None) -> int:
     run_dir = Path("runs") / f"soak-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir.mkdir(parents=True)
     path = run_dir / "scenario.toml"
-    path.write_text(dumps(chain_scenario(args.robots, args.minutes * 60.0)))
+    raw = chain_scenario(args.robots, args.minutes * 60.0)
+    leader = raw["robots"][0]  # its 60-s script, repeated: standing still after it, the followers (v >= 15) could not keep formation
+    leader["script"] = leader["script"] * math.ceil(args.minutes * 60.0 / sum(s[2] for s in leader["script"]))
+    path.write_text(dumps(raw))
     command = [sys.executable, "-m", "launch.cli", "run", str(path), "--mode", "realtime", "--run-dir", str(run_dir), "--quiet"]
     print(f"soak: {args.robots} robots in real time for {args.minutes:g} min -> {run_dir}", flush=True)
     result = subprocess.run(command)
