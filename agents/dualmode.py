@@ -46,11 +46,12 @@ class MPCController:
         self.params = params
         self.horizon = params.horizon
         self.law = terminal_law
-        self.ocp = ocp if ocp is not None else FormationOCP(dt=dt, setpoint=setpoint, params=params)
+        self.ocp = ocp if ocp is not None else FormationOCP(dt=dt, setpoint=setpoint, params=params, law=terminal_law)
         self._plan = initial_plan(params.horizon)  # u_hat_j(.; k)
         self.terminal = None if terminal_law is None else TerminalFunctions(
             terminal_law, bounds=params.bounds, horizon=params.horizon, leader_horizon=params.horizon)
         self._memory = None if terminal_law is None else terminal_law.initial_memory()
+        self.last_mpc: dict | None = None  # what the last MPC step weighed (for Lemma 4.3's diagnosis)
 
     def in_terminal_region(self, x_e) -> bool:
         r = self.params.terminal_radius
@@ -60,6 +61,7 @@ class MPCController:
         q_i, q_j = obs.leader_pose, obs.pose
         leader_plan = obs.leader_plan[: self.horizon]
         x_e = cartesian_error(q_i, q_j, self.setpoint.cartesian)
+        self.last_mpc = None
         if self.in_terminal_region(x_e):
             decision = self._terminal_step(q_i, q_j, leader_plan)
         else:
@@ -93,6 +95,9 @@ class MPCController:
         else:
             used, cost, mode = result.plan, result.cost, "mpc"
         status = result.status if used is result.plan else f"{result.status}; kept warm start"
+        self.last_mpc = {"p": p, "candidate": candidate, "candidate_cost": cand_cost, "candidate_excess": cand_excess,
+                         "solver_cost": result.cost, "solver_excess": result.terminal_excess, "used_excess":
+                         cand_excess if used is candidate else result.terminal_excess, "kept_warm_start": used is candidate}
         plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
         return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status)
 

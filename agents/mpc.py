@@ -37,6 +37,7 @@ import numpy as np
 from agents.formation import SetPoint
 from agents.geometry import cartesian_error
 from agents.sqp import GaussNewtonSQP
+from agents.terminal import terminal_closed_loop
 from agents.types import InputBounds
 from world.buffered import Buffered, compiled
 from world.model import rollout
@@ -52,6 +53,7 @@ class MPCParams:
     terminal_band: float = 1.0  # width (Q-norm) over which lambda ramps from 0 to 1
     terminal_penalty: float = 1e4  # rho of the exact L1 penalty on the terminal constraint
     max_iter: int = 30
+    invariance_steps: int = 0  # M: the terminal law's predicted closed loop stays in X_f for M steps after x(k+H)
 
 
 def switch_root(x_norm2, r: float, band: float):
@@ -86,10 +88,12 @@ def stage_cost(x_e, u, params: MPCParams):
     return float(ca.sumsqr(stage_residual(x_e, u, params)))
 
 
-def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams):
+def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams, law=None, law_setpoint=None):
     """The problem's pieces for inputs U (2 x H), on SX, MX or numbers: the stage residuals
-    r_m (J_H = sum_m |r_m|^2), the terminal residual sqrt(Q) x_e(k+H) and X_e (3 x H).
-    setpoint: a SetPoint, or [dx^d, dy^d] (numbers or symbols)."""
+    r_m (J_H = sum_m |r_m|^2), the terminal residuals (sqrt(Q) x_e(k+H), then sqrt(Q) x_e of
+    the M = params.invariance_steps steps of the terminal law's closed loop after it, when
+    `law` is given) and X_e (3 x H). setpoint: a SetPoint, or [dx^d, dy^d] (numbers or symbols);
+    law_setpoint: the law's own set point (its `setpoint`, numbers or symbols)."""
     H = params.horizon
     xy = setpoint.cartesian if isinstance(setpoint, SetPoint) else setpoint
     Q_j = rollout(dt, H)(q_j, U)
@@ -99,17 +103,33 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams)
         x_e = ca.vertcat(*cartesian_error(Q_i[:, m], Q_j[:, m], (xy[0], xy[1])))
         errors.append(x_e)
         residuals.append(stage_residual(x_e, U[:, m], params))
-    terminal = ca.vertcat(*[math.sqrt(q) * errors[-1][n] for n, q in enumerate(params.Q)])
-    return residuals, terminal, ca.horzcat(*errors)
+    weighted = lambda x_e: ca.vertcat(*[math.sqrt(q) * x_e[n] for n, q in enumerate(params.Q)])  # noqa: E731
+    terminals = [weighted(errors[-1])]
+    if law is not None and params.invariance_steps > 0:
+        before_i = Q_i[:, H - 2] if H > 1 else q_i
+        before_j = Q_j[:, H - 2] if H > 1 else q_j
+        for q_i_m, q_j_m in terminal_closed_loop(law, params.bounds, Q_i[:, H - 1], Q_j[:, H - 1],
+                                                 law.memory_symbolic(before_i, before_j, U[:, H - 1], law_setpoint),
+                                                 U_i[:, H - 1], law_setpoint, params.invariance_steps):
+            terminals.append(weighted(ca.vertcat(*cartesian_error(q_i_m, q_j_m, (xy[0], xy[1])))))
+    return residuals, terminals, ca.horzcat(*errors)
 
 
-def formation_cost(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams):
-    """(J_H, |x_e(k+H)|_Q^2, X_e (3 x H))."""
-    residuals, terminal, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=setpoint, params=params)
-    return sum(ca.sumsqr(r) for r in residuals), ca.sumsqr(terminal), X_e
+def formation_cost(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams, law=None, law_setpoint=None):
+    """(J_H, the largest |x_e|_Q^2 the terminal constraints bound, X_e (3 x H))."""
+    residuals, terminals, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=setpoint, params=params, law=law,
+                                                law_setpoint=law_setpoint)
+    return sum(ca.sumsqr(r) for r in residuals), _largest([ca.sumsqr(t) for t in terminals]), X_e
 
 
-def _build(dt: float, params: MPCParams):
+def _largest(values):
+    out = values[0]
+    for v in values[1:]:
+        out = ca.fmax(out, v)
+    return out
+
+
+def _build(dt: float, params: MPCParams, law):
     """(input scale, compiled evaluation, solver) of problem (7)-(9), the set point a parameter."""
     H = params.horizon
     # The solver works on inputs scaled by the half-widths of U, so v and w have like sizes.
@@ -118,13 +138,14 @@ def _build(dt: float, params: MPCParams):
     U = U_scaled * ca.DM(scale.reshape(H, 2).T)
     q_j, q_i = ca.SX.sym("q_j", 3), ca.SX.sym("q_i", 3)
     U_i = ca.SX.sym("U_i", 2, H)
-    xy = ca.SX.sym("setpoint", 2)
-    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy)
-    residuals, terminal, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params)
+    xy, law_xy = ca.SX.sym("setpoint", 2), ca.SX.sym("law_setpoint", 2)
+    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy)
+    residuals, terminals, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
+                                                law_setpoint=law_xy)
     J = sum(ca.sumsqr(r) for r in residuals)
     dual = params.terminal_radius is not None
     r2 = params.terminal_radius ** 2 if dual else 0.0
-    excess = ca.sumsqr(terminal) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
+    excess = _largest([ca.sumsqr(t) for t in terminals]) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
     evaluate = Buffered(compiled(ca.Function("ocp_evaluate", [ca.vec(U_scaled), p], [J, excess, X_e])))
     lower, upper = np.tile(params.bounds.lower, H) / scale, np.tile(params.bounds.upper, H) / scale
     if dual:
@@ -132,7 +153,7 @@ def _build(dt: float, params: MPCParams):
         z = ca.vertcat(ca.vec(U_scaled), s)
         solver = GaussNewtonSQP(
             z=z, p=p, residuals=residuals + [s], linear_cost=params.terminal_penalty * s,
-            constraints=[(terminal, -r2 - s)], lbz=np.r_[lower, 0.0], ubz=np.r_[upper, np.inf], max_iter=params.max_iter,
+            constraints=[(t, -r2 - s) for t in terminals], lbz=np.r_[lower, 0.0], ubz=np.r_[upper, np.inf], max_iter=params.max_iter,
             elastic=2 * H, name="ocp_sqp",
         )
     else:
@@ -164,21 +185,30 @@ class FormationOCP:
     # A terminal constraint counts as met up to this excess in |x|_Q^2.
     FEASIBILITY_TOL = 1e-6
 
-    def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams):
+    def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams, law=None):
+        """law: the terminal law whose closed loop the invariance constraints predict (needed
+        when params.invariance_steps > 0, ignored otherwise)."""
         self.params = params
         self.setpoint = np.array(setpoint.cartesian, dtype=np.float64)
-        key = (dt, params)
-        if key not in _PROBLEMS:  # one per process for every follower with this dt, H, Q, R, U, X_f
-            _PROBLEMS[key] = _build(dt, params)
+        if params.invariance_steps > 0 and params.terminal_radius is not None:
+            if law is None:
+                raise ValueError("invariance_steps > 0 needs the terminal law")
+        else:
+            law = None
+        key = (dt, params, None if law is None else (type(law), law.params, law.dt))
+        if key not in _PROBLEMS:  # one per process for every follower with this dt, H, Q, R, U, X_f (and law)
+            _PROBLEMS[key] = _build(dt, params, law)
         self._scale, self._evaluate, self._solver = _PROBLEMS[key]
-        self._p = np.zeros(6 + 2 * params.horizon + 2)
-        self._p[-2:] = self.setpoint
+        self._p = np.zeros(6 + 2 * params.horizon + 4)
+        self._p[-4:-2] = self.setpoint
+        if law is not None:
+            self._p[-2:] = law.setpoint
 
     def parameters(self, q_j, q_i, leader_plan) -> np.ndarray:
-        """p = [q_j(k), q_i(k), u_hat_i(k .. k+H-1; k), F^d] (a new array)."""
+        """p = [q_j(k), q_i(k), u_hat_i(k .. k+H-1; k), F^d, the law's set point] (a new array)."""
         p = self._p
         p[0:3], p[3:6] = q_j, q_i
-        p[6:-2] = np.ravel(leader_plan)
+        p[6:-4] = np.ravel(leader_plan)
         return p.copy()
 
     def evaluate(self, plan: np.ndarray, p: np.ndarray) -> tuple[float, float, np.ndarray]:

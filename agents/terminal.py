@@ -59,6 +59,24 @@ class TerminalLaw:
 _FUNCTIONS: dict[tuple, tuple[Buffered, ...]] = {}
 
 
+def saturate(u, bounds: InputBounds | None):
+    """u clipped to U, on symbols."""
+    return u if bounds is None else ca.fmin(ca.fmax(u, ca.DM(bounds.lower)), ca.DM(bounds.upper))
+
+
+def terminal_closed_loop(law: TerminalLaw, bounds: InputBounds | None, q_i, q_j, memory, u_i, setpoint, steps: int):
+    """The saturated law's closed loop on symbols, from (q_i, q_j) and the law's memory, the
+    leader holding input u_i, for `steps` steps: yields the poses (q_i, q_j) after each step.
+    The MPC's invariance constraints (agents/mpc.py) are written on it."""
+    step = unicycle_step(law.dt)
+    for _ in range(steps):
+        u, _ = law.symbolic(q_i, q_j, memory, u_i, setpoint)
+        u = saturate(u, bounds)
+        memory = law.memory_symbolic(q_i, q_j, u, setpoint)
+        q_j, q_i = step(q_j, u), step(q_i, u_i)
+        yield q_i, q_j
+
+
 def _functions(law: TerminalLaw, bounds: InputBounds | None, horizon: int, leader_horizon: int) -> tuple[Buffered, ...]:
     """The compiled functions (see the module docstring), shared by every follower of this
     process with the same law, gains, U, dt and horizons (the set point is an argument)."""
@@ -75,12 +93,9 @@ def _build(law: TerminalLaw, bounds: InputBounds | None, horizon: int, leader_ho
     memory, setpoint = ca.SX.sym("memory", law.MEMORY), ca.SX.sym("setpoint", 2)
     plan_i, used = ca.SX.sym("plan_i", 2, L), ca.SX.sym("used", 2, H)
 
-    def saturate(u):
-        return u if bounds is None else ca.fmin(ca.fmax(u, ca.DM(bounds.lower)), ca.DM(bounds.upper))
-
     def law_at(qi, qj, mem, ui):
         u, singular = law.symbolic(qi, qj, mem, ui, setpoint)
-        return saturate(u), singular
+        return saturate(u, bounds), singular
 
     def leader(m):
         return plan_i[:, min(m, L - 1)]

@@ -4,8 +4,9 @@
 
 1. Closed loop with the project's solver (Gauss-Newton SQP, daqp, buffered calls): every
    follower problem (parameters and warm start) met in the run is recorded.
-2. The baseline: CasADi Opti + IPOPT on MX, cold start (Opti's default initial guess), the
-   same problem built from the same `formation_terms`. Each solver in turn solves every
+2. The baseline: CasADi Opti + IPOPT on MX, the same problem built from the same
+   `formation_terms`, cold start (Opti's default initial guess) and warm-started with the
+   project's own warm start (the fair comparison of the closed loops). Each solver in turn solves every
    recorded problem `--repeat` times in this run; times are per solve; the objectives
    (cost + terminal penalty) are compared problem by problem.
 3. Closed loop again with the baseline solving every MPC step; both runs' closed-loop costs
@@ -27,7 +28,8 @@ import numpy as np
 
 from agents.dualmode import MPCController
 from agents.geometry import cartesian_error
-from agents.mpc import FormationOCP, OCPResult, formation_cost, stage_cost
+from agents.mpc import FormationOCP, OCPResult, formation_terms, stage_cost
+from launch.controllers import terminal_law
 from launch.runner import RunRecord, run_in_process
 from launch.scenario import Scenario, load
 
@@ -35,18 +37,24 @@ DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "launch" / "scenario
 
 
 class OptiIpoptOCP:
-    """The naive baseline: Opti + IPOPT, MX, cold start, the same problem as FormationOCP."""
+    """The baseline: Opti + IPOPT, MX, the same problem as FormationOCP (terminal and invariance
+    constraints, one inequality each, softened by the same slack); cold start (Opti's default
+    initial guess) or, with warm=True, the project's own warm start."""
 
-    def __init__(self, *, dt, setpoint, params):
-        self.params = params
-        self._exact = FormationOCP(dt=dt, setpoint=setpoint, params=params)  # only to score results identically
+    def __init__(self, *, dt, setpoint, params, law, warm: bool = False):
+        self.params, self.warm = params, warm
+        self._exact = FormationOCP(dt=dt, setpoint=setpoint, params=params, law=law)  # only to score results identically
         H = params.horizon
         opti = ca.Opti()
         U, s = opti.variable(2, H), opti.variable()
         self._q_j, self._q_i, self._U_i = opti.parameter(3), opti.parameter(3), opti.parameter(2, H)
-        J, x2_H, _ = formation_cost(U, self._q_j, self._q_i, self._U_i, dt=dt, setpoint=setpoint, params=params)
+        self._law_xy = opti.parameter(2)
+        residuals, terminals, _ = formation_terms(U, self._q_j, self._q_i, self._U_i, dt=dt, setpoint=setpoint, params=params,
+                                                  law=law, law_setpoint=self._law_xy)
+        J = sum(ca.sumsqr(r) for r in residuals)
         opti.minimize(J + params.terminal_penalty * s + s ** 2)
-        opti.subject_to(x2_H - params.terminal_radius ** 2 <= s)
+        for t in terminals:
+            opti.subject_to(ca.sumsqr(t) - params.terminal_radius ** 2 <= s)
         opti.subject_to(s >= 0)
         b = params.bounds
         opti.subject_to(opti.bounded(b.v_min, U[0, :], b.v_max))
@@ -66,6 +74,9 @@ class OptiIpoptOCP:
         opti.set_value(self._q_j, p[:3])
         opti.set_value(self._q_i, p[3:6])
         opti.set_value(self._U_i, np.asarray(p[6:6 + 2 * H]).reshape(H, 2).T)  # then the set point, a constant here
+        opti.set_value(self._law_xy, p[-2:])
+        if self.warm:
+            opti.set_initial(self._U, np.asarray(guess, dtype=np.float64).reshape(H, 2).T)
         start = time.perf_counter()
         try:
             sol = opti.solve()
@@ -127,6 +138,33 @@ def closed_loop_cost(scenario: Scenario, record: RunRecord) -> dict[str, float]:
     return costs
 
 
+def spread(path: str, trials: int) -> None:
+    """The closed-loop cost ratio (project / IPOPT with the same warm start) over random starts:
+    is a ratio away from 1 the solver, or which local minimum each one falls into?"""
+    from launch.montecarlo import Draw, perturbed
+    from launch.scenario import load_raw, parse
+
+    raw = load_raw(path, ["defaults.mpc.invariance_steps=0"])
+    ratios, per_robot = [], {}
+    for t, child in enumerate(np.random.SeedSequence(1).spawn(trials)):
+        scenario = parse(perturbed(raw, np.random.default_rng(child), Draw()))
+        robots = [r for r in scenario.robots if r.mpc is not None]
+        law = {r.id: terminal_law(r, scenario.dt) for r in robots}
+        ours = closed_loop_cost(scenario, closed_loop(scenario, lambda r: FormationOCP(
+            dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=law[r.id])))
+        ipopt = closed_loop_cost(scenario, closed_loop(scenario, lambda r: OptiIpoptOCP(
+            dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=law[r.id], warm=True)))
+        ratios.append(sum(ours.values()) / sum(ipopt.values()))
+        for rid in ours:
+            per_robot.setdefault(rid, []).append(ours[rid] / ipopt[rid])
+    q = lambda a: np.percentile(a, [0, 25, 50, 75, 100])  # noqa: E731
+    print(f"closed-loop cost ratio project / warm IPOPT over {trials} random starts (offset 30, heading 0.6; seed 1): "
+          "min / quartiles / max")
+    print("  all followers " + " / ".join(f"{x:.4f}" for x in q(ratios)))
+    for rid, values in per_robot.items():
+        print(f"  robot {rid}       " + " / ".join(f"{x:.4f}" for x in q(values)))
+
+
 def _stats(ms: list[float]) -> tuple[float, float]:
     return statistics.median(ms), float(np.percentile(ms, 99))
 
@@ -135,15 +173,25 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     parser.add_argument("--repeat", type=int, default=3, help="solves of each recorded problem per solver")
+    parser.add_argument("--trials", type=int, default=20,
+                        help="closed loops from random starts (fleet montecarlo's draw) for the spread of the cost ratio")
     args = parser.parse_args(argv)
-    scenario = load(args.scenario)
+    # The comparison is on the paper's problem (7)-(9): IPOPT does not cope with the invariance
+    # constraints (NaN gradients where the robust law's v_j / l_ij terms blow up from a cold
+    # start, tens of seconds per problem warm-started); the project's solver on the default
+    # problem (with them) is timed on its own closed loop at the end.
+    scenario = load(args.scenario, ["defaults.mpc.invariance_steps=0"])
     mpc_robots = [r for r in scenario.robots if r.mpc is not None]
 
     problems: dict[str, list] = {r.id: [] for r in mpc_robots}
-    ours = {r.id: FormationOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc) for r in mpc_robots}
+    ours = {r.id: FormationOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, scenario.dt))
+            for r in mpc_robots}
     record = closed_loop(scenario, lambda r: Recording(ours[r.id], problems[r.id]))
     cost_ours = closed_loop_cost(scenario, record)
-    baseline = {r.id: OptiIpoptOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc) for r in mpc_robots}
+    baseline = {r.id: OptiIpoptOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, scenario.dt))
+                for r in mpc_robots}
+    warm = {r.id: OptiIpoptOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, scenario.dt), warm=True)
+            for r in mpc_robots}
 
     def solve_all(solvers) -> tuple[list[float], list[float]]:
         """Every recorded problem, `repeat` times in a row per solver; (times, objectives)."""
@@ -162,8 +210,12 @@ def main(argv=None) -> int:
     times["baseline"], objectives["baseline"] = solve_all(baseline)
     gap = [a - b for a, b in zip(objectives["ours"], objectives["baseline"])]
 
+    times["warm"], objectives["warm"] = solve_all(warm)
+    gap_warm = [a - b for a, b in zip(objectives["ours"], objectives["warm"])]
+
     record_base = closed_loop(scenario, lambda r: baseline[r.id])
     cost_base = closed_loop_cost(scenario, record_base)
+    cost_warm = closed_loop_cost(scenario, closed_loop(scenario, lambda r: warm[r.id]))
 
     n = sum(len(v) for v in problems.values())
     med_o, p99_o = _stats(times["ours"])
@@ -171,15 +223,34 @@ def main(argv=None) -> int:
     print(f"scenario {scenario.name}: {n} follower MPC problems from the closed loop, each solved {args.repeat}x per solver")
     print(f"{'solver':<44} {'median ms':>10} {'p99 ms':>10}")
     print(f"{'Gauss-Newton SQP + daqp, buffered (project)':<44} {med_o:10.3f} {p99_o:10.3f}")
+    med_w, p99_w = _stats(times["warm"])
     print(f"{'Opti + IPOPT, MX, cold start (baseline)':<44} {med_b:10.3f} {p99_b:10.3f}")
-    print(f"speed-up (baseline / project): median {med_b / med_o:.1f}x, p99 {p99_b / p99_o:.1f}x")
-    print(f"per-problem objective, project - baseline: median {statistics.median(gap):+.3g}, max {max(gap):+.3g}")
-    total_ours, total_base = sum(cost_ours.values()), sum(cost_base.values())
-    print(f"closed-loop cost sum L(x_e(k+1), u(k)): project {total_ours:.4f}, baseline {total_base:.4f}, "
-          f"ratio {total_ours / total_base:.4f}")
+    print(f"{'Opti + IPOPT, MX, the same warm start':<44} {med_w:10.3f} {p99_w:10.3f}")
+    print(f"speed-up (cold baseline / project): median {med_b / med_o:.1f}x, p99 {p99_b / p99_o:.1f}x; "
+          f"(warm / project): median {med_w / med_o:.1f}x, p99 {p99_w / p99_o:.1f}x")
+    print(f"per-problem objective, project - cold baseline: median {statistics.median(gap):+.3g}, max {max(gap):+.3g}; "
+          f"- warm baseline: median {statistics.median(gap_warm):+.3g}, max {max(gap_warm):+.3g}")
+    total_ours, total_base, total_warm = sum(cost_ours.values()), sum(cost_base.values()), sum(cost_warm.values())
+    print(f"closed-loop cost sum L(x_e(k+1), u(k)): project {total_ours:.4f}, cold baseline {total_base:.4f} "
+          f"(ratio {total_ours / total_base:.4f}), warm baseline {total_warm:.4f} (ratio {total_ours / total_warm:.4f})")
     for rid in cost_ours:
         print(f"  robot {rid} (leader {scenario.robot(rid).leader}): project {cost_ours[rid]:.4f}, "
-              f"baseline {cost_base[rid]:.4f}, ratio {cost_ours[rid] / cost_base[rid]:.4f}")
+              f"cold {cost_base[rid]:.4f} (ratio {cost_ours[rid] / cost_base[rid]:.4f}), "
+              f"warm {cost_warm[rid]:.4f} (ratio {cost_ours[rid] / cost_warm[rid]:.4f})")
+    if args.trials:
+        spread(args.scenario, args.trials)
+    default = load(args.scenario)
+    with_invariance: dict[str, list] = {r.id: [] for r in default.robots if r.mpc is not None}
+    solvers = {r.id: FormationOCP(dt=default.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, default.dt))
+               for r in default.robots if r.mpc is not None}
+    cost_default = closed_loop_cost(default, closed_loop(default, lambda r: Recording(solvers[r.id], with_invariance[r.id])))
+    timed = [solvers[rid].solve(p=p, guess=g).solve_ms for rid, items in with_invariance.items() for p, g in items
+             for _ in range(args.repeat)]
+    med_d, p99_d = _stats(timed)
+    steps = {r.mpc.invariance_steps for r in default.robots if r.mpc is not None}
+    print(f"the project's solver on the default problem (invariance_steps {sorted(steps)}): "
+          f"{len(timed) // args.repeat} problems, median {med_d:.3f} ms, p99 {p99_d:.3f} ms "
+          f"({med_d / med_o:.2f}x / {p99_d / p99_o:.2f}x the paper's problem); closed-loop cost {sum(cost_default.values()):.4f}")
     return 0
 
 

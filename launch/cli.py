@@ -7,6 +7,7 @@
     fleet agent  SCENARIO --connect ENDPOINT --run RUN --robot ID [--mode ...]
     fleet record SCENARIO --connect ENDPOINT --run RUN --out PATH
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
+    fleet montecarlo SCENARIO [--trials M] [--seed S] [--offset R] [--heading A] [--workers W] [--out DIR]
 
 Exit codes: 0 success; 2 bad scenario or arguments (one line naming the field, nothing
 started); 1 a run or process failed; 130 / 143 stopped by SIGINT / SIGTERM.
@@ -88,6 +89,15 @@ def _parser() -> argparse.ArgumentParser:
     bus_args(record)
     record.add_argument("--out", type=Path, required=True)
 
+    mc = sub.add_parser("montecarlo", help="a scenario over random initial poses, in-process: convergence and Lemma 4.3")
+    scenario_args(mc)
+    mc.add_argument("--trials", type=int, default=200)
+    mc.add_argument("--seed", type=int, default=1)
+    mc.add_argument("--offset", type=float, default=30.0, help="followers start uniformly in a disc of this radius around their slots")
+    mc.add_argument("--heading", type=float, default=0.6, help="and with a heading offset uniform in [-heading, heading] (rad)")
+    mc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
+    mc.add_argument("--out", type=Path, help="output directory (default runs/montecarlo-<scenario>-seed<S>/)")
+
     compare = sub.add_parser("compare", help="are two runs' commands and final poses identical?")
     compare.add_argument("summaries", type=Path, nargs=2)
     return parser
@@ -105,9 +115,40 @@ def _compare(a_path: Path, b_path: Path) -> int:
     return 0 if same else 1
 
 
-def _progress(done: int, total: int) -> None:
+def _montecarlo(args) -> int:
+    import os
+
+    from launch.montecarlo import Draw, format_table, picture, run_study, table
+    from launch.scenario import load_raw, parse
+
+    for name in ("trials", "offset", "heading"):
+        if not getattr(args, name) > 0:
+            print(f"fleet montecarlo: --{name} must be > 0", file=sys.stderr)
+            return 2
+    raw = load_raw(args.scenario, args.overrides)
+    scenario = parse(raw)
+    workers = args.workers or os.cpu_count() or 1
+    out = args.out or Path("runs") / f"montecarlo-{scenario.name}-seed{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    draw = Draw(offset=args.offset, heading=args.heading)
+    print(f"{scenario.name}: {args.trials} trials, seed {args.seed}, offsets up to {draw.offset:g} and "
+          f"{draw.heading:g} rad around the slots, {workers} workers")
+    started = time.perf_counter()
+    results = run_study(raw, trials=args.trials, seed=args.seed, draw=draw, workers=workers,
+                        progress=lambda done, total: _progress(done, total, "trial"))
+    rows = table(results)
+    print(format_table(rows))
+    (out / "montecarlo.json").write_text(json.dumps({
+        "scenario": scenario.name, "trials": args.trials, "seed": args.seed, "offset": draw.offset, "heading": draw.heading,
+        "overrides": args.overrides, "summary": rows, "results": results}, indent=1) + "\n")
+    picture(results, out / "violations.png", f"{scenario.name}: {args.trials} trials, seed {args.seed}")
+    print(f"{time.perf_counter() - started:.0f} s; {out / 'montecarlo.json'}, {out / 'violations.png'}")
+    return 0
+
+
+def _progress(done: int, total: int, what: str = "step") -> None:
     if done == total or done % max(1, total // 20) == 0:
-        print(f"\r  step {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
+        print(f"\r  {what} {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
 
 def _in_process(args, scenario) -> int:
@@ -214,9 +255,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "compare":
         return _compare(*args.summaries)
     try:
+        if args.command == "montecarlo":
+            return _montecarlo(args)
         scenario = None if args.command == "router" else load(args.scenario, args.overrides)
         if args.command == "check":
             print(f"{args.scenario}: ok ({len(scenario.robots)} robots, {scenario.steps} steps of {scenario.dt})")
+            for robot in scenario.robots:
+                if robot.controller == "dual-mode":
+                    m = robot.mpc
+                    print(f"  robot {robot.id}: X_f = |x_e|_Q <= {m.terminal_radius:g}, terminal law {robot.terminal}, "
+                          f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H) (H = {m.horizon})")
             return 0
         if args.command == "run":
             if args.in_process:

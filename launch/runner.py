@@ -32,6 +32,7 @@ class RunRecord:
     modes: list[list[str]] = field(default_factory=list)  # [k][n]
     costs: list[list[float | None]] = field(default_factory=list)
     solve_ms: list[list[float | None]] = field(default_factory=list)
+    plans: list[list[np.ndarray | None]] = field(default_factory=list)  # [k][n]: u_hat(.; k+1), transmitted at k
     wall_time: float = 0.0
 
     @property
@@ -43,6 +44,7 @@ class RunRecord:
         self.modes.append([d.mode for d in decisions])
         self.costs.append([d.cost for d in decisions])
         self.solve_ms.append([d.solve_ms for d in decisions])
+        self.plans.append([d.plan for d in decisions])
 
 
 def observe(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: dict) -> Observation:
@@ -54,7 +56,8 @@ def observe(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: dict)
     return Observation(k=k, pose=poses[robot_id], leader_pose=poses[leader], leader_plan=plan)
 
 
-def run_in_process(scenario: Scenario, *, progress=None) -> RunRecord:
+def run_in_process(scenario: Scenario, *, progress=None, inspect=None) -> RunRecord:
+    """progress(k + 1, K) after each step; inspect(k, controllers, decisions) after the decisions of step k."""
     ids = tuple(r.id for r in scenario.robots)
     controllers = {rid: build_controller(scenario, rid) for rid in ids}
     K, N = scenario.steps, len(ids)
@@ -67,6 +70,8 @@ def run_in_process(scenario: Scenario, *, progress=None) -> RunRecord:
         decisions = [controllers[rid].step(observe(scenario, rid, k, poses, plans)) for rid in ids]
         plans = {rid: d.plan for rid, d in zip(ids, decisions)}
         record.append(k, decisions)
+        if inspect is not None:
+            inspect(k, controllers, decisions)
         record.poses[k + 1] = step_poses(record.poses[k], record.inputs[k], scenario.dt)
         if progress is not None:
             progress(k + 1, K)

@@ -4,7 +4,7 @@ Layout (README "Scenario format" has the full reference):
 
     [scenario]         name, description, dt, duration
     [defaults.limits]  v = [min, max], w = [min, max]        the input set U
-    [defaults.mpc]     H, Q, R, r, band, penalty, max_iter, terminal
+    [defaults.mpc]     H, Q, R, r, band, penalty, max_iter, terminal, invariance_steps
     [defaults.robust]  k1, k2, beta1, boundary_layer, v0
     [defaults.sbc]     k1, k2, d
     [[robots]]         id, pose, controller, leader, setpoint | polar_setpoint, script,
@@ -209,7 +209,8 @@ def _get(table: dict, names: dict[str, str], key: str, section_field: str, defau
 
 # ---------------------------------------------------------------- sections
 _LIMITS_KEYS = ("v", "w")
-_MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal")
+INVARIANCE_STEPS = 10  # default M of [mpc] invariance_steps (agents/mpc.py)
+_MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "invariance_steps")
 _ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 _SBC_KEYS = ("k1", "k2", "d")
 _SECTION_KEYS = {"limits": _LIMITS_KEYS, "mpc": _MPC_KEYS, "robust": _ROBUST_KEYS, "sbc": _SBC_KEYS}
@@ -253,7 +254,12 @@ def _mpc(defaults: dict, robot: dict, where: str, *, dual: bool, limits: InputBo
         raise ScenarioError(name, f"must be >= 1, got {max_iter}")
     radius = band = penalty = None
     terminal = None
+    invariance = 0
     if dual:
+        value, name = _get(table, names, "invariance_steps", field, INVARIANCE_STEPS)
+        invariance = _integer(value, name)
+        if invariance < 0:
+            raise ScenarioError(name, f"must be >= 0, got {invariance}")
         radius = _positive(_number(*_get(table, names, "r", field)), names.get("r", f"{field}.r"))
         band = _positive(_number(*_get(table, names, "band", field, 1.0)), names.get("band", f"{field}.band"))
         penalty = _positive(_number(*_get(table, names, "penalty", field, 1e4)), names.get("penalty", f"{field}.penalty"))
@@ -264,7 +270,7 @@ def _mpc(defaults: dict, robot: dict, where: str, *, dual: bool, limits: InputBo
     params = MPCParams(
         horizon=horizon, Q=weights["Q"], R=weights["R"], bounds=limits, terminal_radius=radius,
         terminal_band=band if band is not None else 1.0,
-        terminal_penalty=penalty if penalty is not None else 1e4, max_iter=max_iter,
+        terminal_penalty=penalty if penalty is not None else 1e4, max_iter=max_iter, invariance_steps=invariance,
     )
     return params, terminal
 
@@ -514,6 +520,11 @@ def dumps(raw: dict) -> str:
 
 def load(path: str | Path, overrides: list[str] = ()) -> Scenario:
     """Read, override and validate a scenario file; raises ScenarioError."""
+    return parse(load_raw(path, overrides))
+
+
+def load_raw(path: str | Path, overrides: list[str] = ()) -> dict:
+    """A scenario file's tables with the overrides applied, not yet validated; raises ScenarioError."""
     path = Path(path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -523,4 +534,4 @@ def load(path: str | Path, overrides: list[str] = ()) -> Scenario:
         raise ScenarioError(str(path), f"not valid TOML: {error}") from None
     for text in overrides:
         apply_override(raw, *parse_override(text))
-    return parse(raw)
+    return raw

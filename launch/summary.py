@@ -1,8 +1,9 @@
 """The run summary (README, "Summary JSON"): the same schema for every way of running a scenario.
 
-Lemma 4.3 is checked on the recorded run for every dual-mode follower of a scripted leader
-(whose transmitted plan is exact, as the Lemma assumes): at every step k where the MPC ran at
-k and k+1 (mode "mpc" both times),
+Lemma 4.3 is checked on the recorded run for every dual-mode follower, at every step k where
+the MPC ran at k and k+1 (mode "mpc" both times), apart for the steps where its leader kept
+the plan the follower predicted with (the Lemma's perfect model; always, for a scripted
+leader, but where its script changes within the horizon) and the others (`lyapunov_check`):
 
     J*(k+1) - J*(k) <= -L(x_e(k+1), u*(k; k)) + tol,   tol = LYAPUNOV_RTOL (1 + |J*(k)|).
 
@@ -26,6 +27,7 @@ from launch.scenario import Scenario
 from launch.controllers import build_controller
 
 LYAPUNOV_RTOL = 1e-9
+PLAN_TOL = 1e-9  # a leader's input or plan entry this close to the predicted one counts as kept
 
 
 def cmd_sha256(inputs: np.ndarray) -> str:
@@ -40,15 +42,31 @@ def _stats(values: list[float]) -> dict | None:
     return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> tuple[int, int, float] | None:
-    """(violations, steps checked, largest excess) of Lemma 4.3 for one robot, or None if it does not apply."""
+def leader_kept_plan(record: RunRecord, i: int, k: int) -> bool:
+    """Did leader i act at step k as its plan sent at k-1 said (u_i(k) = u_hat_i(k; k)), and is
+    the plan it sent at k that plan's continuation with its last input held (what the
+    follower's prediction at k assumed)? Up to PLAN_TOL."""
+    before = record.plans[k - 1][i] if k > 0 else None
+    after = record.plans[k][i]
+    if before is None or after is None or len(before) != len(after):
+        return False
+    expected = np.vstack([before[1:], before[-1:]])
+    return bool(np.abs(record.inputs[k, i] - before[0]).max() <= PLAN_TOL and np.abs(after - expected).max() <= PLAN_TOL)
+
+
+def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> dict | None:
+    """Lemma 4.3 for one dual-mode follower, or None if it does not apply: at every step k where
+    the MPC ran at k and k+1, split by the Lemma's assumption that the model is perfect, which
+    for the leader's part means that it kept the plan the follower predicted with from k to k+1
+    (`leader_kept_plan`; a scripted leader keeps it except where its script changes within the
+    horizon). {"checked", "violations", "worst_excess"} where it held, and the same under
+    "leader_changed_plan" where it did not (reported, not a failure of the method)."""
     robot = scenario.robot(robot_id)
-    if robot.controller != "dual-mode" or scenario.robot(robot.leader).controller != "script":
+    if robot.controller != "dual-mode" or not record.plans:
         return None
     j = record.robot_ids.index(robot_id)
     i = record.robot_ids.index(robot.leader)
-    violations = checked = 0
-    worst = -np.inf
+    held, changed = [], []
     for k in range(record.steps - 1):
         if record.modes[k][j] != "mpc" or record.modes[k + 1][j] != "mpc":
             continue
@@ -56,11 +74,13 @@ def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> tupl
         decrease = float(stage_cost(x_next, record.inputs[k, j], robot.mpc))
         j_k, j_next = record.costs[k][j], record.costs[k + 1][j]
         excess = (j_next - j_k) + decrease
-        worst = max(worst, excess)
-        checked += 1
-        if excess > LYAPUNOV_RTOL * (1.0 + abs(j_k)):
-            violations += 1
-    return violations, checked, (float(worst) if checked else None)
+        (held if leader_kept_plan(record, i, k) else changed).append((excess, LYAPUNOV_RTOL * (1.0 + abs(j_k))))
+
+    def counts(steps):
+        return {"checked": len(steps), "violations": sum(e > tol for e, tol in steps),
+                "worst_excess": max((float(e) for e, _ in steps), default=None)}
+
+    return {**counts(held), "leader_changed_plan": counts(changed)}
 
 
 def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int) -> dict:
@@ -102,9 +122,10 @@ def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
         "input_bound_violations": (
             None if robot.limits is None else int(sum(not robot.limits.contains(u) for u in inputs))
         ),
-        "lyapunov_violations": None if lyap is None else lyap[0],
-        "lyapunov_checked": None if lyap is None else lyap[1],
-        "lyapunov_worst_excess": None if lyap is None else lyap[2],
+        "lyapunov_violations": None if lyap is None else lyap["violations"],
+        "lyapunov_checked": None if lyap is None else lyap["checked"],
+        "lyapunov_worst_excess": None if lyap is None else lyap["worst_excess"],
+        "lyapunov_leader_changed_plan": None if lyap is None else lyap["leader_changed_plan"],
         "solve_ms": _stats(solve),
         "cmd_sha256": cmd_sha256(inputs),
     }
