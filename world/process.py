@@ -86,11 +86,19 @@ class World:
         self._poses_pub = self.session.declare_publisher(self.keys.poses, congestion_control=block)
         self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block)
 
+    FINAL_LINGER = 0.2  # s between the final clock message and closing the session
+
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
         message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
                         steps=self.scenario.steps, late=self.late, missing=self.missing,
                         rejected=self.rejections.nonzero(), lost=self.lost, detail=detail)
         self._clock_pub.put(encode(message))
+        if phase in ("done", "abort"):
+            # the process closes its session next, and a close can drop what is still in Zenoh's
+            # transmit queue: once, the final "done" never reached the launcher or the recorder
+            # (both had the poses of step K published just before it), and the launcher failed a
+            # good run. Give the queue time to drain.
+            time.sleep(self.FINAL_LINGER)
 
     def _publish_poses(self, k: int, poses: np.ndarray, applied: np.ndarray | None) -> None:
         """Each robot's Pose (its own and its leader's, measured now), then one Poses for observers."""
