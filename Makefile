@@ -14,6 +14,16 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# Debian's chromium, for the test that screenshots the recording in Rerun's web viewer: installed
+# where apt-get and root are there (CI); elsewhere that test says why it skips.
+CHROMIUM_STAMP := $(VENV)/.chromium
+$(CHROMIUM_STAMP): $(STAMP)
+	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1 || \
+	  { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null 2>&1; }; } || \
+	  echo "chromium not installed: the web-viewer screenshot test will skip"
+	touch $(CHROMIUM_STAMP)
+
 # The paper's chain as separate processes over Zenoh, its recording checked, and its commands
 # compared bit for bit with the single-process reference run.
 demo: $(STAMP)
@@ -21,9 +31,10 @@ demo: $(STAMP)
 	$(VENV)/bin/rerun rrd verify runs/demo/run.rrd
 	$(VENV)/bin/fleet run launch/scenarios/paper-c-chain5.toml --in-process --quiet --summary runs/demo/reference.json > /dev/null
 	$(VENV)/bin/fleet compare runs/demo/summary.json runs/demo/reference.json
+	$(VENV)/bin/fleet figures runs/demo
 	@echo "open the recording with: $(VENV)/bin/rerun runs/demo/run.rrd"
 
-test: $(STAMP)
+test: $(STAMP) $(CHROMIUM_STAMP)
 	$(PY) -m pytest -q
 
 bench-solver: $(STAMP)

@@ -1,5 +1,7 @@
 """The `fleet` command.
 
+    fleet list                                   the shipped scenarios (SCENARIO may be one's name)
+    fleet figures RUN_DIR [--out DIR]            trajectories, errors and inputs as PNG and PDF
     fleet check SCENARIO                         validate a scenario
     fleet run SCENARIO [--in-process | --mode lockstep|realtime] [--record PATH] [--summary PATH] [--run-dir DIR]
     fleet router --listen ENDPOINT               one piece by hand (several hosts):
@@ -39,7 +41,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     def scenario_args(p):
-        p.add_argument("scenario", help="scenario TOML file")
+        p.add_argument("scenario", help="scenario TOML file, or the name of a shipped one (fleet list)")
         p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
                        help="override a scenario value (TOML syntax), e.g. scenario.dt=0.1 or robots.2.mpc.H=8")
 
@@ -88,6 +90,12 @@ def _parser() -> argparse.ArgumentParser:
     scenario_args(record)
     bus_args(record)
     record.add_argument("--out", type=Path, required=True)
+
+    sub.add_parser("list", help="the shipped scenarios and what they show")
+
+    figures = sub.add_parser("figures", help="the paper's kind of figures (PNG and PDF) from a run directory")
+    figures.add_argument("run_dir", type=Path)
+    figures.add_argument("--out", type=Path, help="output directory (default: the run directory)")
 
     mc = sub.add_parser("montecarlo", help="a scenario over random initial poses, in-process: convergence and Lemma 4.3")
     scenario_args(mc)
@@ -254,7 +262,27 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "compare":
         return _compare(*args.summaries)
+    if args.command == "figures":
+        from launch.figures import write_figures
+
+        try:
+            written = write_figures(args.run_dir, args.out)
+        except ScenarioError as error:
+            print(f"fleet figures: {error}", file=sys.stderr)
+            return 2
+        print("\n".join(str(p) for p in written))
+        return 0
+    if args.command == "list":
+        from launch.scenario import shipped
+
+        for name, description in shipped():
+            print(f"{name:<28} {description}")
+        return 0
     try:
+        if getattr(args, "scenario", None) is not None:
+            from launch.scenario import resolve
+
+            args.scenario = str(resolve(args.scenario))
         if args.command == "montecarlo":
             return _montecarlo(args)
         scenario = None if args.command == "router" else load(args.scenario, args.overrides)

@@ -174,7 +174,8 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         router = supervisor.start("router", ["router", "--listen", endpoint, *(["--config", str(router_config)] if router_config else [])])
         if not wait_for_port(port, 20.0):
             raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
-        run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "mode": mode, "secure": security is not None,
+        run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "scenario_path": str(Path(scenario_path).resolve()),
+                    "overrides": list(overrides), "mode": mode, "secure": security is not None,
                     "observer": str(security.observer_config) if security else None}
         (run_dir / "run.json").write_text(json.dumps(run_info) + "\n")  # for observers: written once the router listens
         supervisor.start_spawner(scenario_path, overrides)  # it imports and builds while the recorder starts
@@ -211,12 +212,19 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         summary = _summary(scenario, bus, supervisor, watch, mode=mode, run_id=run_id,
                            outcome=f"stopped by {stopped}" if stopped else outcome)
         summary_path.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+        write_trace(run_dir / "trace.npz", bus.run_record())
         print(format_summary(summary))
         print(f"summary: {summary_path}\nrecording: {record}")
     if stopped:
         return 130 if stopped == "SIGINT" else 143
     ok = outcome == "done" and not failures and summary is not None and summary["complete"]
     return 0 if ok else 1
+
+
+def write_trace(path: Path, record: RunRecord) -> None:
+    """Every pose, applied input and mode of the run (what `fleet figures` draws from)."""
+    np.savez_compressed(path, robot_ids=np.array(record.robot_ids), poses=record.poses, inputs=record.inputs,
+                        modes=np.array(record.modes, dtype="U16").reshape(record.steps, len(record.robot_ids)))
 
 
 def _stopping(stop: Stop) -> str:

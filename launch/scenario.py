@@ -518,6 +518,30 @@ def dumps(raw: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+SHIPPED = Path(__file__).resolve().parent / "scenarios"
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """A scenario file: the path itself if it exists, else the shipped scenario of that name
+    (`fleet run paper-c-chain5`); raises ScenarioError."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    shipped = SHIPPED / f"{name_or_path}.toml"
+    if shipped.exists():
+        return shipped
+    raise ScenarioError(str(name_or_path), "no such file, nor a shipped scenario of that name (see `fleet list`)")
+
+
+def shipped() -> list[tuple[str, str]]:
+    """(name, description) of every shipped scenario."""
+    out = []
+    for path in sorted(SHIPPED.glob("*.toml")):
+        head = tomllib.loads(path.read_text()).get("scenario", {})
+        out.append((path.stem, head.get("description", "")))
+    return out
+
+
 def load(path: str | Path, overrides: list[str] = ()) -> Scenario:
     """Read, override and validate a scenario file; raises ScenarioError."""
     return parse(load_raw(path, overrides))

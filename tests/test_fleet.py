@@ -60,9 +60,15 @@ def test_the_recording_verifies_and_holds_every_step(chain_run):
     np.testing.assert_allclose(final, expected, rtol=0, atol=1e-4)  # stored as float32 by rerun
     plans = frame["/map/predicted:LineStrips2D:strips"].dropna()
     assert len(plans) == K and all(len(row) == N for row in plans)  # every robot's plan at every step
-    for name in ("dx", "dy", "dtheta", "l", "eta"):
-        errors = frame[f"/errors/{name}:Scalars:scalars"].dropna()
+    for name in ("errors/position", "errors/heading", "formation/l", "formation/eta"):
+        errors = frame[f"/{name}:Scalars:scalars"].dropna()
         assert len(errors) == K + 1 and all(len(row) == N - 1 for row in errors), name
+    frame_poses = frame["/frame/robots:Arrows2D:origins"].dropna()  # the root's frame: the root at the origin
+    assert len(frame_poses) == K + 1 and np.allclose(np.array(list(frame_poses.iloc[-1]))[0], 0.0, atol=1e-4)
+    events = frame["/events:TextLog:text"].dropna()
+    texts = [t for row in events for t in row]
+    assert any("enters X_f" in t for t in texts) and any(t.startswith("done at step") for t in texts)
+    assert any("mpc -> terminal" in t or "relaxed -> terminal" in t for t in texts)
     solve = frame["/mpc/solve_ms:Scalars:scalars"].dropna()
     assert len(solve) == K + 1
 

@@ -63,7 +63,7 @@ class Recorder:
             if message.phase in ("done", "abort"):
                 self.finished = message.phase
                 self.recording.event(f"{message.phase} at step {message.k} {message.detail}".strip(),
-                                     level="INFO" if message.phase == "done" else "ERROR")
+                                     level="INFO" if message.phase == "done" else "ERROR", t=message.k * self.scenario.dt)
         elif family == "poses":
             if message.k - 1 > self.logged and message.cmd_latency_ms:
                 self.steps.setdefault(message.k - 1, Step()).latency_ms = message.cmd_latency_ms
@@ -93,7 +93,7 @@ class Recorder:
         """Record until the run is done or aborted (its outcome) or a stop signal (raises Stop)."""
         self.stop.check()  # stopped before the recording began: no file
         self.recording = Recording(self.scenario, self.path, recording_id=self.keys.run)
-        self.recording.event(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots")
+        self.recording.event(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots", t=0.0)
         for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
             self.tap.subscribe(self.session, key)
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))

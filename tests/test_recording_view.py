@@ -1,0 +1,103 @@
+"""The recording and the figures as a person sees them: the blueprint, the web viewer rendered
+by headless Chromium, `fleet figures`, and finding shipped scenarios by name."""
+
+import io
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import scenario_path
+from fleet_helpers import run_fleet
+from launch.supervisor import free_port
+from launch.scenario import load
+from viewer_helpers import CHROMIUM, screenshots
+from world.palette import robot_colours
+from world.recording import PLOTS, blueprint
+
+pytestmark = pytest.mark.fleet
+
+
+@pytest.fixture(scope="module")
+def chain_dir(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("view")
+    result = run_fleet(run_dir, "paper-c-chain5")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return run_dir
+
+
+def _views(container):
+    for part in container.contents:
+        if hasattr(part, "contents") and not hasattr(part, "origin"):
+            yield from _views(part)
+        else:
+            yield part
+
+
+def test_the_blueprint_opens_on_sim_time_with_one_plot_per_quantity():
+    scenario = load(scenario_path("paper-c-chain5"))
+    bp = blueprint(scenario)
+    assert bp.time_panel.timeline == "sim_time"
+    views = list(_views(bp.root_container))
+    names = [str(v.name) for v in views]
+    assert "formation in the root's frame" in names and "world" in names and "events" in names
+    assert all(name in names for name, _ in PLOTS)
+    assert len(PLOTS) == 9  # position and heading error, l, eta, v, w, J*, solve time, latency
+
+
+def colour_pixels(png: bytes, colours: np.ndarray, tolerance: int = 12) -> list[int]:
+    """How many pixels of the image have each colour (within tolerance per channel)."""
+    import matplotlib.image
+
+    image = (matplotlib.image.imread(io.BytesIO(png), format="png")[:, :, :3] * 255).astype(int)
+    return [int((np.abs(image - c).max(axis=2) <= tolerance).sum()) for c in colours.astype(int)]
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make installs it where apt-get and root are there)")
+def test_the_web_viewer_draws_every_robot_in_its_colour(chain_dir):
+    """Rerun's web viewer on loopback, screenshotted by headless Chromium: the map and the plots
+    are drawn, with each of the five robots' colours on screen (50 pixels or more each) (a blank or loading viewer has
+    none of them)."""
+    colours = robot_colours(5)
+
+    def ready(png):
+        return all(n >= 50 for n in colour_pixels(png, colours))
+
+    shot = screenshots(chain_dir / "run.rrd", chain_dir / "viewer.png", (free_port(), free_port(), free_port()), ready=ready)
+    counts = colour_pixels(shot.read_bytes(), colours)
+    assert all(n >= 50 for n in counts), counts
+
+
+def test_fleet_figures_writes_the_papers_kind_of_figures(chain_dir):
+    result = subprocess.run([sys.executable, "-m", "launch.cli", "figures", str(chain_dir)], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    for name in ("trajectories", "errors", "inputs"):
+        png, pdf = chain_dir / f"{name}.png", chain_dir / f"{name}.pdf"
+        assert png.stat().st_size > 20_000 and pdf.read_bytes()[:5] == b"%PDF-", name
+        counts = colour_pixels(png.read_bytes(), robot_colours(5)[1:])  # every follower drawn in its colour
+        least = 10 if name == "trajectories" else 50  # the chain's paths lie on one another: outlines and ends show
+        assert all(n >= least for n in counts), (name, counts)
+
+
+def test_fleet_figures_of_a_directory_that_is_not_a_run_exits_2(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "launch.cli", "figures", str(tmp_path)], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and "not a run directory" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_shipped_scenarios_are_listed_and_found_by_name():
+    listed = subprocess.run([sys.executable, "-m", "launch.cli", "list"], capture_output=True, text=True, timeout=60)
+    assert listed.returncode == 0
+    names = [line.split()[0] for line in listed.stdout.splitlines()]
+    assert {"paper-a-track-stop-reverse", "paper-b-reverse-robust", "paper-b-reverse-sbc", "paper-c-chain5",
+            "wedge7-sbc"} <= set(names)
+    check = subprocess.run([sys.executable, "-m", "launch.cli", "check", "paper-c-chain5"], capture_output=True, text=True,
+                           timeout=60)
+    assert check.returncode == 0 and "ok (5 robots" in check.stdout
+    missing = subprocess.run([sys.executable, "-m", "launch.cli", "run", "no-such-scenario"], capture_output=True, text=True,
+                             timeout=60)
+    assert missing.returncode == 2 and "no-such-scenario" in missing.stderr
+    assert len(missing.stderr.strip().splitlines()) == 1
