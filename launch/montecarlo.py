@@ -56,23 +56,8 @@ class Draw:
 
 
 def slot_poses(raw: dict) -> dict[str, np.ndarray]:
-    """Each robot's slot pose on the nominal start: the root as given, followers by set point."""
-    robots = {r["id"]: r for r in raw["robots"]}
-    scenario = parse(raw)
-    poses: dict[str, np.ndarray] = {}
-    order, graph = list(scenario.graph.roots), scenario.graph
-    for rid in order:  # leaders before their followers
-        order.extend(graph.followers_of(rid))
-    for rid in order:
-        robot = scenario.robot(rid)
-        if robot.leader is None:
-            poses[rid] = np.array(robots[rid]["pose"], dtype=np.float64)
-            continue
-        q_i = poses[robot.leader]
-        dx, dy = robot.setpoint.cartesian
-        c, s = math.cos(q_i[2]), math.sin(q_i[2])
-        poses[rid] = np.array([q_i[0] + c * dx - s * dy, q_i[1] + s * dx + c * dy, q_i[2]])
-    return poses
+    """Each robot's slot pose on the nominal start (Scenario.slot_poses) of the tables `raw`."""
+    return {rid: np.array(q) for rid, q in parse(raw).slot_poses().items()}
 
 
 def perturbed(raw: dict, rng: np.random.Generator, draw: Draw) -> dict:

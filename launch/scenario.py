@@ -128,6 +128,24 @@ class Scenario:
         needs = [self.robot(f).mpc.horizon for f in self.graph.followers_of(robot_id) if self.robot(f).mpc]
         return max(needs, default=1)
 
+    def slot_poses(self) -> dict[str, tuple[float, float, float]]:
+        """Each robot's pose on the nominal start: roots as given, each follower at its set point
+        F_ij^d behind its leader's slot, with its leader's heading (leaders first)."""
+        poses: dict[str, tuple[float, float, float]] = {}
+        order = list(self.graph.roots)
+        for rid in order:
+            order.extend(self.graph.followers_of(rid))
+        for rid in order:
+            robot = self.robot(rid)
+            if robot.leader is None:
+                poses[rid] = tuple(robot.pose)
+                continue
+            x, y, theta = poses[robot.leader]
+            dx, dy = robot.setpoint.cartesian
+            c, s = math.cos(theta), math.sin(theta)
+            poses[rid] = (x + c * dx - s * dy, y + s * dx + c * dy, theta)
+        return poses
+
 
 # ---------------------------------------------------------------- typed access to raw tables
 _MISSING = object()

@@ -61,20 +61,9 @@ PLOTS = (  # (view name, entities): one plot per quantity
 
 
 def nominal_slots(scenario: Scenario) -> np.ndarray:
-    """(N, 2): each robot's position on the nominal start, the root as given, followers by set point."""
-    poses = {}
-    order = list(scenario.graph.roots)
-    for rid in order:
-        order.extend(scenario.graph.followers_of(rid))
-    for rid in order:
-        robot = scenario.robot(rid)
-        if robot.leader is None:
-            poses[rid] = np.array(robot.pose, dtype=np.float64)
-            continue
-        q_i, (dx, dy) = poses[robot.leader], robot.setpoint.cartesian
-        c, s = math.cos(q_i[2]), math.sin(q_i[2])
-        poses[rid] = np.array([q_i[0] + c * dx - s * dy, q_i[1] + s * dx + c * dy, q_i[2]])
-    return np.array([poses[r.id][:2] for r in scenario.robots])
+    """(N, 2): each robot's position on the nominal start (Scenario.slot_poses)."""
+    slots = scenario.slot_poses()
+    return np.array([slots[r.id][:2] for r in scenario.robots])
 
 
 def _bounds(points: np.ndarray, margin: float) -> rrb.VisualBounds2D:
