@@ -80,7 +80,7 @@ class MPCController:
         p = self.ocp.parameters(q_j, q_i, leader_plan)
         tol = FormationOCP.FEASIBILITY_TOL
         candidate = self.params.bounds.clip(self._plan)
-        cand_cost, cand_excess, _ = self.ocp.evaluate(candidate, p)
+        cand_cost, cand_excess, cand_errors = self.ocp.evaluate(candidate, p)
         cand_ok = cand_excess <= tol and np.isfinite(cand_cost)
         try:
             result = self.ocp.solve(p=p, guess=self._plan)
@@ -95,9 +95,9 @@ class MPCController:
         else:
             used, cost, mode = result.plan, result.cost, "mpc"
         status = result.status if used is result.plan else f"{result.status}; kept warm start"
-        self.last_mpc = {"p": p, "candidate": candidate, "candidate_cost": cand_cost, "candidate_excess": cand_excess,
-                         "solver_cost": result.cost, "solver_excess": result.terminal_excess, "used_excess":
-                         cand_excess if used is candidate else result.terminal_excess, "kept_warm_start": used is candidate}
+        self.last_mpc = {"candidate": candidate, "candidate_cost": cand_cost, "candidate_excess": cand_excess,
+                         "candidate_errors": cand_errors,
+                         "used_excess": cand_excess if used is candidate else result.terminal_excess}
         plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
         return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status)
 

@@ -115,13 +115,6 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
     return residuals, terminals, ca.horzcat(*errors)
 
 
-def formation_cost(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams, law=None, law_setpoint=None):
-    """(J_H, the largest |x_e|_Q^2 the terminal constraints bound, X_e (3 x H))."""
-    residuals, terminals, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=setpoint, params=params, law=law,
-                                                law_setpoint=law_setpoint)
-    return sum(ca.sumsqr(r) for r in residuals), _largest([ca.sumsqr(t) for t in terminals]), X_e
-
-
 def _largest(values):
     out = values[0]
     for v in values[1:]:

@@ -133,6 +133,9 @@ def _montecarlo(args) -> int:
         if not getattr(args, name) > 0:
             print(f"fleet montecarlo: --{name} must be > 0", file=sys.stderr)
             return 2
+    if args.workers < 0:
+        print("fleet montecarlo: --workers must be >= 0 (0: one per core)", file=sys.stderr)
+        return 2
     raw = load_raw(args.scenario, args.overrides)
     scenario = parse(raw)
     workers = args.workers or os.cpu_count() or 1

@@ -59,6 +59,16 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     colours = robot_colours(len(ids)) / 255.0
     written = []
 
+    def two_panels(ylabels, title):
+        """Two stacked plots over t, their grid, labels and title; the legend goes on the first."""
+        figure, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        for ax, label in zip(axes, ylabels):
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        axes[1].set_xlabel("t")
+        axes[0].set_title(f"{scenario.name}: {title}")
+        return figure, axes
+
     def save(figure, name):
         figure.tight_layout()
         for ext in ("png", "pdf"):
@@ -82,23 +92,17 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     save(figure, "trajectories")
 
     followers = [(n, r) for n, r in enumerate(scenario.robots) if r.leader is not None]
-    figure, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    figure, axes = two_panels(("position error |(dx, dy)|", "heading error dtheta (rad)"), "formation errors")
     for n, robot in followers:
         i = ids.index(robot.leader)
         errors = [formation_errors(poses[k, i], poses[k, n], robot.setpoint.cartesian, robot.setpoint.polar) for k in range(K + 1)]
         axes[0].plot(t, [np.hypot(e["dx"], e["dy"]) for e in errors], color=colours[n], label=f"robot {robot.id}")
         axes[1].plot(t, [e["dtheta"] for e in errors], color=colours[n])
     axes[0].set_yscale("symlog", linthresh=1e-2)
-    axes[0].set_ylabel("position error |(dx, dy)|")
-    axes[1].set_ylabel("heading error dtheta (rad)")
-    axes[1].set_xlabel("t")
     axes[0].legend(fontsize=8, ncol=2)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    axes[0].set_title(f"{scenario.name}: formation errors")
     save(figure, "errors")
 
-    figure, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    figure, axes = two_panels(("v (dashed: U)", "w (rad per time unit)"), "inputs against U")
     for n, rid in enumerate(ids):
         axes[0].plot(t[:-1], inputs[:, n, 0], color=colours[n], label=f"robot {rid}", linewidth=1.0)
         axes[1].plot(t[:-1], inputs[:, n, 1], color=colours[n], linewidth=1.0)
@@ -108,12 +112,6 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
         for ax, (low, high) in zip(axes, ((b.v_min, b.v_max), (b.w_min, b.w_max))):
             for bound in (low, high):
                 ax.axhline(bound, color="black", linestyle="--", linewidth=0.8)
-    axes[0].set_ylabel("v (dashed: U)")
-    axes[1].set_ylabel("w (rad per time unit)")
-    axes[1].set_xlabel("t")
     axes[0].legend(fontsize=8, ncol=3)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    axes[0].set_title(f"{scenario.name}: inputs against U")
     save(figure, "inputs")
     return written

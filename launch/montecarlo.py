@@ -29,12 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from agents.dualmode import MPCController
-from agents.geometry import cartesian_error
 from agents.mpc import FormationOCP, stage_cost
-from launch.controllers import terminal_law
 from launch.runner import run_in_process
 from launch.scenario import parse
-from launch.summary import LYAPUNOV_RTOL, leader_kept_plan, robot_summary
+from launch.summary import LemmaStep, lemma_steps, robot_summary
 
 FAILURES = {
     "candidate infeasible": "the shifted candidate ends outside X_f at k+1 (X_f not invariant under the sampled, "
@@ -75,19 +73,16 @@ def perturbed(raw: dict, rng: np.random.Generator, draw: Draw) -> dict:
     return {**raw, "robots": robots}
 
 
-def diagnose_step(params, ocp: FormationOCP, k: int, j_k: float, j_next: float, x_next, u_k, info_k: dict | None,
-                  info_next: dict) -> dict:
+def diagnose_step(params, step: LemmaStep, info_k: dict | None, info_next: dict) -> dict:
     """One checked step: the excess of (13)-(16) split into the proof's links (module docstring).
     info_k, info_next: what the controller weighed at k and k+1 (MPCController.last_mpc)."""
-    tol_abs = LYAPUNOV_RTOL * (1.0 + abs(j_k))
-    decrease = stage_cost(x_next, u_k, params)
-    excess = j_next - j_k + decrease
+    excess, tol_abs = step.excess, step.tol
     candidate = info_next["candidate"]
     cand_cost, cand_excess = info_next["candidate_cost"], info_next["candidate_excess"]
-    _, _, errors = ocp.evaluate(candidate, info_next["p"])
-    appended = stage_cost(errors[-1], candidate[-1], params)  # L(x(k+H+1; k), u^T(k+H)), evaluated at k+1
-    solver_gap = j_next - cand_cost
-    prediction = cand_cost - j_k + decrease - appended
+    # L(x(k+H+1; k), u^T(k+H)), evaluated at k+1: the candidate's last predicted error and input
+    appended = stage_cost(info_next["candidate_errors"][-1], candidate[-1], params)
+    solver_gap = step.j_next - cand_cost
+    prediction = cand_cost - step.j_k + step.decrease - appended
     feasible = cand_excess <= FormationOCP.FEASIBILITY_TOL
     if excess <= tol_abs:
         failure = None
@@ -103,12 +98,13 @@ def diagnose_step(params, ocp: FormationOCP, k: int, j_k: float, j_next: float, 
         failure = "rounding"
     appended_input = candidate[-1]
     bounds = params.bounds
-    return {"k": k, "excess": float(excess), "solver_minus_candidate": float(solver_gap), "appended_stage": float(appended),
+    return {"k": step.k, "excess": float(excess), "solver_minus_candidate": float(solver_gap), "appended_stage": float(appended),
             "terminal_excess_at_k": None if info_k is None else float(info_k["used_excess"]),
             "appended_input": [float(x) for x in appended_input],
             "appended_input_saturated": bool(np.any(np.isclose(appended_input, bounds.lower) | np.isclose(appended_input, bounds.upper))),
             "prediction_change": float(prediction), "candidate_terminal_excess": float(cand_excess),
-            "candidate_feasible": bool(feasible), "J_k": float(j_k), "J_next": float(j_next), "failure": failure}
+            "candidate_feasible": bool(feasible), "J_k": float(step.j_k), "J_next": float(step.j_next), "failure": failure,
+            "leader_kept_plan": step.leader_kept_plan}
 
 
 def run_trial(raw: dict) -> dict:
@@ -135,7 +131,7 @@ def summarise_trial(scenario, record, captured) -> dict:
         converged = (summary["first_terminal_step"] is not None and abs(err["dx"]) <= 0.5 and abs(err["dy"]) <= 0.5
                      and abs(err["dtheta"]) <= 0.05 and not summary["input_bound_violations"]
                      and summary["mode_steps"].get("fallback", 0) == 0)
-        steps = lemma_steps(scenario, record, robot.id, captured.get(robot.id, {}))
+        steps = diagnosed_steps(scenario, record, robot.id, captured.get(robot.id, {}))
         held = [s for s in steps if s["leader_kept_plan"]]
         changed = [s for s in steps if not s["leader_kept_plan"]]
         bad = [s for s in steps if s["failure"] is not None]
@@ -153,23 +149,11 @@ def summarise_trial(scenario, record, captured) -> dict:
     return robots
 
 
-def lemma_steps(scenario, record, robot_id: str, captured: dict[int, dict]) -> list[dict]:
-    """Every step k where follower robot_id ran the MPC at k and k+1, diagnosed."""
+def diagnosed_steps(scenario, record, robot_id: str, captured: dict[int, dict]) -> list[dict]:
+    """Every step where Lemma 4.3 is checked for follower robot_id (launch/summary.py), diagnosed."""
     robot = scenario.robot(robot_id)
-    if robot.controller != "dual-mode":
-        return []
-    j, i = record.robot_ids.index(robot_id), record.robot_ids.index(robot.leader)
-    ocp = FormationOCP(dt=scenario.dt, setpoint=robot.setpoint, params=robot.mpc, law=terminal_law(robot, scenario.dt))
-    out = []
-    for k in range(record.steps - 1):
-        if record.modes[k][j] != "mpc" or record.modes[k + 1][j] != "mpc" or k + 1 not in captured:
-            continue
-        x_next = cartesian_error(record.poses[k + 1, i], record.poses[k + 1, j], robot.setpoint.cartesian)
-        step = diagnose_step(robot.mpc, ocp, k, record.costs[k][j], record.costs[k + 1][j], x_next,
-                             record.inputs[k, j], captured.get(k), captured[k + 1])
-        step["leader_kept_plan"] = leader_kept_plan(record, i, k)
-        out.append(step)
-    return out
+    return [diagnose_step(robot.mpc, step, captured.get(step.k), captured[step.k + 1])
+            for step in lemma_steps(scenario, record, robot_id) or [] if step.k + 1 in captured]
 
 
 # ---------------------------------------------------------------- the study
@@ -245,6 +229,8 @@ def format_table(rows: list[dict]) -> str:
         lines.append(f"{r['robot']:>5} {r['leader'] + ' ' + r['leader_controller'][:6]:>10} {r['converged']:>4}/{r['trials']:<4} "
                      f"{entry:>14} {r['lemma_checked']:>13} {r['lemma_violations']:>5} {r['trials_with_violations']:>6} {worst:>9}  "
                      f"{changed:>19}  {r['input_bound_violations']:>6} {r['solver_failures']:>8}  {links}")
+    seen = sorted({link.split(" (")[0] for r in rows for link in r["failures_by_link"]})
+    lines += [f"  {link}: {FAILURES[link]}" for link in seen]
     return "\n".join(lines)
 
 

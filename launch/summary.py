@@ -17,6 +17,7 @@ cost). 1e-9 relative leaves a thousandfold margin on both, far below any genuine
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -54,33 +55,59 @@ def leader_kept_plan(record: RunRecord, i: int, k: int) -> bool:
     return bool(np.abs(record.inputs[k, i] - before[0]).max() <= PLAN_TOL and np.abs(after - expected).max() <= PLAN_TOL)
 
 
-def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> dict | None:
-    """Lemma 4.3 for one dual-mode follower, or None if it does not apply: at every step k where
-    the MPC ran at k and k+1, split by the Lemma's assumption that the model is perfect, which
-    for the leader's part means that it kept the plan the follower predicted with from k to k+1
-    (`leader_kept_plan`; a scripted leader keeps it except where its script changes within the
-    horizon). {"checked", "violations", "worst_excess"} where it held, and the same under
-    "leader_changed_plan" where it did not (reported, not a failure of the method)."""
+@dataclass(frozen=True)
+class LemmaStep:
+    """One step k where a follower ran the MPC at k and k+1: the terms of (16)."""
+
+    k: int
+    j_k: float  # J*(k)
+    j_next: float  # J*(k+1)
+    decrease: float  # L(x_e(k+1), u*(k; k))
+    leader_kept_plan: bool  # the Lemma's perfect model, for the leader's part
+
+    @property
+    def excess(self) -> float:
+        return (self.j_next - self.j_k) + self.decrease
+
+    @property
+    def tol(self) -> float:
+        return LYAPUNOV_RTOL * (1.0 + abs(self.j_k))
+
+
+def lemma_steps(scenario: Scenario, record: RunRecord, robot_id: str) -> list[LemmaStep] | None:
+    """Every step where Lemma 4.3 is checked for a dual-mode follower (None for other robots)."""
     robot = scenario.robot(robot_id)
     if robot.controller != "dual-mode" or not record.plans:
         return None
     j = record.robot_ids.index(robot_id)
     i = record.robot_ids.index(robot.leader)
-    held, changed = [], []
+    steps = []
     for k in range(record.steps - 1):
         if record.modes[k][j] != "mpc" or record.modes[k + 1][j] != "mpc":
             continue
         x_next = cartesian_error(record.poses[k + 1, i], record.poses[k + 1, j], robot.setpoint.cartesian)
-        decrease = float(stage_cost(x_next, record.inputs[k, j], robot.mpc))
-        j_k, j_next = record.costs[k][j], record.costs[k + 1][j]
-        excess = (j_next - j_k) + decrease
-        (held if leader_kept_plan(record, i, k) else changed).append((excess, LYAPUNOV_RTOL * (1.0 + abs(j_k))))
+        steps.append(LemmaStep(k, record.costs[k][j], record.costs[k + 1][j],
+                               float(stage_cost(x_next, record.inputs[k, j], robot.mpc)), leader_kept_plan(record, i, k)))
+    return steps
 
-    def counts(steps):
-        return {"checked": len(steps), "violations": sum(e > tol for e, tol in steps),
-                "worst_excess": max((float(e) for e, _ in steps), default=None)}
 
-    return {**counts(held), "leader_changed_plan": counts(changed)}
+def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> dict | None:
+    """Lemma 4.3 for one dual-mode follower, or None if it does not apply, split by the Lemma's
+    assumption that the model is perfect, which for the leader's part means that it kept the
+    plan the follower predicted with from k to k+1 (`leader_kept_plan`; a scripted leader keeps
+    it except where its script changes within the horizon). {"checked", "violations",
+    "worst_excess"} where it held, and the same under "leader_changed_plan" where it did not
+    (reported, not a failure of the method)."""
+    steps = lemma_steps(scenario, record, robot_id)
+    if steps is None:
+        return None
+
+    def counts(subset):
+        return {"checked": len(subset), "violations": sum(s.excess > s.tol for s in subset),
+                "worst_excess": max((float(s.excess) for s in subset), default=None)}
+
+    return {**counts([s for s in steps if s.leader_kept_plan]),
+            "leader_changed_plan": counts([s for s in steps if not s.leader_kept_plan])}
 
 
 def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int) -> dict:

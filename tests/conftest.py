@@ -46,3 +46,14 @@ def run_raw():
         return scenario, record, build_summary(scenario, record, mode="in-process")
 
     return run
+
+
+@pytest.fixture(scope="session")
+def chain_run(tmp_path_factory):
+    """paper-c-chain5 through `fleet run` in lockstep, once for every test that reads its run directory."""
+    from fleet_helpers import run_fleet
+
+    run_dir = tmp_path_factory.mktemp("chain")
+    result = run_fleet(run_dir, "paper-c-chain5")
+    assert result.returncode == 0, result.stderr[-3000:]
+    return run_dir

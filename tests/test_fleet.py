@@ -28,14 +28,6 @@ def assert_same_as_reference(name: str, summary: dict) -> None:
         assert summary["robots"][rid]["final_pose"] == robot["final_pose"], rid
 
 
-@pytest.fixture(scope="module")
-def chain_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("chain")
-    result = run_fleet(run_dir, "paper-c-chain5")
-    assert result.returncode == 0, result.stderr[-3000:]
-    return run_dir
-
-
 def test_lockstep_chain_is_bit_identical_to_the_in_process_run(chain_run):
     summary = summary_of(chain_run)
     assert summary["mode"] == "lockstep" and summary["complete"] and summary["outcome"] == "done"

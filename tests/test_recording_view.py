@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from conftest import scenario_path
-from fleet_helpers import run_fleet
 from launch.supervisor import free_port
 from launch.scenario import load
 from viewer_helpers import CHROMIUM, screenshots
@@ -17,14 +16,6 @@ from world.palette import robot_colours
 from world.recording import PLOTS, blueprint
 
 pytestmark = pytest.mark.fleet
-
-
-@pytest.fixture(scope="module")
-def chain_dir(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("view")
-    result = run_fleet(run_dir, "paper-c-chain5")
-    assert result.returncode == 0, result.stderr[-3000:]
-    return run_dir
 
 
 def _views(container):
@@ -55,26 +46,28 @@ def colour_pixels(png: bytes, colours: np.ndarray, tolerance: int = 12) -> list[
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make installs it where apt-get and root are there)")
-def test_the_web_viewer_draws_every_robot_in_its_colour(chain_dir):
+def test_the_web_viewer_draws_every_robot_in_its_colour(chain_run):
     """Rerun's web viewer on loopback, screenshotted by headless Chromium: the map and the plots
     are drawn, with each of the five robots' colours on screen (50 pixels or more each) (a blank or loading viewer has
     none of them)."""
     colours = robot_colours(5)
+    # measured on a rendered viewer: 114 to 7036 pixels per robot (the root's colour is in the
+    # thin lines of the all-robot plots only); a blank or loading viewer has 0 of each
 
     def ready(png):
         return all(n >= 50 for n in colour_pixels(png, colours))
 
-    shot = screenshots(chain_dir / "run.rrd", chain_dir / "viewer.png", (free_port(), free_port(), free_port()), ready=ready)
+    shot = screenshots(chain_run / "run.rrd", chain_run / "viewer.png", (free_port(), free_port(), free_port()), ready=ready)
     counts = colour_pixels(shot.read_bytes(), colours)
     assert all(n >= 50 for n in counts), counts
 
 
-def test_fleet_figures_writes_the_papers_kind_of_figures(chain_dir):
-    result = subprocess.run([sys.executable, "-m", "launch.cli", "figures", str(chain_dir)], capture_output=True, text=True,
+def test_fleet_figures_writes_the_papers_kind_of_figures(chain_run):
+    result = subprocess.run([sys.executable, "-m", "launch.cli", "figures", str(chain_run)], capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0, result.stderr
     for name in ("trajectories", "errors", "inputs"):
-        png, pdf = chain_dir / f"{name}.png", chain_dir / f"{name}.pdf"
+        png, pdf = chain_run / f"{name}.png", chain_run / f"{name}.pdf"
         assert png.stat().st_size > 20_000 and pdf.read_bytes()[:5] == b"%PDF-", name
         counts = colour_pixels(png.read_bytes(), robot_colours(5)[1:])  # every follower drawn in its colour
         least = 10 if name == "trajectories" else 50  # the chain's paths lie on one another: outlines and ends show
