@@ -18,11 +18,22 @@ pose. Then it uses the last plan it has, shifted to step k with its last input h
 tail (the leader's terminal input cannot be computed here): leader_plan "shifted". After H
 such steps in a row the last plan is used up: the robot is in degraded mode (leader_plan
 "lost"), holding the last input it knew while it keeps measuring its leader, until its
-leader's plans come back. Messages older than `max_age` (three control periods) when they
-are handled are rejected as "stale", never applied.
+leader's plans come back. Stale messages are rejected ("stale"), never applied: a pose that
+came in more than three control periods before it is handled (both times on this host's
+clock), and a leader's decision for a step more than three steps before the newest pose this
+robot has (the world's step clock). No sender's stamp is compared with this host's clock, so
+hosts need not agree on the time.
 
-The world's liveliness token is watched: when it vanishes (world killed, or the router gone)
-the robot stops commanding and exits with an error within a few milliseconds.
+Only one process may be robot j: before it declares its liveliness token the agent looks for
+a live instance of robot j (on any host, through the routers) and, if one stays for a second,
+exits with DuplicateRobot (exit 2) before it has sent anything; two that start at once both
+declare, see each other, and the one whose instance id sorts later leaves.
+
+The world's liveliness token is watched: when it vanishes (world killed, router gone, or the
+network cut between this host and the world's) the robot stops commanding (no poses come)
+and waits: in real time for `supervision.rejoin_within` seconds, for the world to come back
+(a cut link that returns), then it goes on from the newest pose; in lockstep, or when the
+wait is over, it exits with an error.
 """
 
 from __future__ import annotations
@@ -48,9 +59,15 @@ class AgentAbort(RuntimeError):
     pass
 
 
+class DuplicateRobot(RuntimeError):
+    """Another process is robot j already (its instance id is in the message)."""
+
+
 class Agent:
     AHEAD = 10  # steps: messages stamped further in the future are not kept
     WORLD_GRACE = 0.25  # s: the world's "done" may arrive just after its token vanishes
+    CLAIM_WAIT = 1.0  # s: a dead instance's token vanishes when its router sees the link close
+    STALE_STEPS = 3  # a leader's decision this many steps behind the newest pose is stale
     POLL = 0.002  # s: how often to look for a leader's plan that is not in when the pose is
 
     def __init__(self, *, scenario: Scenario, robot_id: str, keys: Keys, session: zenoh.Session, log: logging.Logger,
@@ -59,7 +76,9 @@ class Agent:
         self.mode, self.timeout = mode, timeout
         period = scenario.dt / rtf
         self.wait = 0.5 * period
-        self.max_age_ns = int(3 * period * 1e9)
+        self.max_age_ns = int(self.STALE_STEPS * period * 1e9)
+        self.world_grace = max(self.WORLD_GRACE, scenario.supervision.rejoin_within if mode == "realtime" else 0.0)
+        self.world_losses = 0
         self.robot = scenario.robot(robot_id)
         self.leader = self.robot.leader
         self.controller = build_controller(scenario, robot_id)
@@ -95,10 +114,10 @@ class Agent:
             self._links = {f: FaultyLink(link, rng, self.inbox, delay_line) for f, link in links.items()}
 
     def _handle(self, item) -> None:
-        key, payload, _ = item
+        key, payload, received_ns = item
         if payload is APPEARED or payload is VANISHED:
             if self.keys.parse_alive(key) is not None:
-                self.world_vanished_at = None if payload is APPEARED else time.monotonic()
+                self._world_token(payload is APPEARED)
             return
         parsed = self.keys.parse(key)
         if parsed is None:
@@ -112,7 +131,8 @@ class Agent:
             elif family == "pose" and subject == self.robot_id:
                 if "pose" in self._links and not self._links["pose"].admit(item):
                     return
-                pose = self._fresh(decode(payload, expect="pose", subject=subject))
+                pose = decode(payload, expect="pose", subject=subject)
+                self._fresh_pose(pose, received_ns)
                 if self.leader and self.leader not in pose.measured:
                     raise MessageError("value", f"a pose of step {pose.k} without the leader's measured pose")
                 self._check_pose_step(pose)
@@ -120,18 +140,36 @@ class Agent:
             elif family == "decision" and subject == self.leader:
                 if "plan" in self._links and not self._links["plan"].admit(item):
                     return
-                decision = self._fresh(decode(payload, expect="decision", subject=subject, rows=self.leader_plan_length))
+                decision = decode(payload, expect="decision", subject=subject, rows=self.leader_plan_length)
+                self._fresh_plan(decision)
                 k = decision.k + 1  # the plan's first step
                 self._check_step(k, k >= self.k and k not in self.leader_plans)
                 self.leader_plans[k] = decision.plan
         except MessageError as error:
             self.rejections.add(error, key)
 
-    def _fresh(self, message):
-        """Real time: reject a message that is older than max_age when it is handled."""
-        if self.mode == "realtime" and now_ns() - message.stamp_ns > self.max_age_ns:
-            raise MessageError("stale", f"step {message.k} message is {(now_ns() - message.stamp_ns) / 1e6:.0f} ms old")
-        return message
+    def _fresh_pose(self, pose, received_ns: int) -> None:
+        """Real time: reject a pose that came in more than max_age ago (this host's clock, at
+        both ends: the Inbox stamps what it receives), e.g. one queued while this robot hung."""
+        if self.mode == "realtime" and (waited := time.time_ns() - received_ns) > self.max_age_ns:
+            raise MessageError("stale", f"step {pose.k} pose came in {waited / 1e6:.0f} ms ago")
+
+    def _fresh_plan(self, decision) -> None:
+        """Real time: reject a leader's decision for a step STALE_STEPS or more before the newest
+        pose this robot has: the world's step clock, not the leader's wall clock."""
+        newest = max(self.poses, default=self.k)
+        if self.mode == "realtime" and newest - decision.k > self.STALE_STEPS:
+            raise MessageError("stale", f"step {decision.k} decision while the world is at step {newest}")
+
+    def _world_token(self, appeared: bool) -> None:
+        if appeared and self.world_vanished_at is not None:
+            self.log.warning("the world's liveliness token is back after %.2f s", time.monotonic() - self.world_vanished_at)
+            self.world_vanished_at = None
+        elif not appeared and self.world_vanished_at is None:
+            self.world_losses += 1
+            self.world_vanished_at = time.monotonic()
+            if self.world_grace > self.WORLD_GRACE:
+                self.log.warning("the world's liveliness token vanished: waiting up to %.1f s for it to come back", self.world_grace)
 
     def _check_step(self, k: int, ok: bool) -> None:
         """The past, a replay or a duplicate; or more than AHEAD steps beyond the newest pose."""
@@ -150,9 +188,34 @@ class Agent:
             self._check_step(pose.k, ok)
 
     # ------------------------------------------------------------ run
+    def _live_instances(self) -> set[str]:
+        replies = self.session.liveliness().get(self.keys.alive("robot", self.robot_id, "*"), timeout=2.0)
+        found = set()
+        for reply in replies:
+            if reply.ok is not None and (parsed := self.keys.parse_alive(str(reply.ok.key_expr))) is not None:
+                found.add(parsed[2])
+        return found
+
+    def claim(self):
+        """Declare this process robot j's only live instance (its liveliness token), or raise
+        DuplicateRobot before anything is sent."""
+        deadline = time.monotonic() + self.CLAIM_WAIT
+        while live := self._live_instances():
+            if time.monotonic() > deadline:
+                raise DuplicateRobot(f"robot {self.robot_id} is running already (instance {', '.join(sorted(live))}): "
+                                     "refusing to be a second one")
+            time.sleep(0.1)
+        own = instance_id()
+        token = self.session.liveliness().declare_token(self.keys.alive("robot", self.robot_id, own))
+        earlier = sorted(i for i in self._live_instances() if i != own and i < own)
+        if earlier:  # we started at the same moment as another: the earlier id stays
+            token.undeclare()
+            raise DuplicateRobot(f"robot {self.robot_id} started twice at once; instance {earlier[0]} stays, {own} leaves")
+        return token
+
     def run(self) -> str:
+        token = self.claim()
         self._declare()
-        token = self.session.liveliness().declare_token(self.keys.alive("robot", self.robot_id, instance_id()))
         try:
             return self._loop()
         finally:
@@ -174,8 +237,9 @@ class Agent:
                 self.finished = "done"  # the world's final pose: its "done" follows, there is nothing left to decide
             if self.finished is not None:
                 return self.finished
-            if self.world_vanished_at is not None and time.monotonic() - self.world_vanished_at > self.WORLD_GRACE:
-                return "abort: the world's liveliness token vanished (world or router lost)"
+            if self.world_vanished_at is not None and time.monotonic() - self.world_vanished_at > self.world_grace:
+                return (f"abort: the world's liveliness token vanished (world or router lost, or the network cut) "
+                        f"and did not come back within {self.world_grace:.2f} s")
             stepped = False
             while self._try_step():  # every step that is ready (after a stall of the world, two can be)
                 stepped = True
@@ -193,7 +257,7 @@ class Agent:
         if self._pose_seen_at is not None:
             waits.append(self.POLL)
         if self.world_vanished_at is not None:
-            waits.append(self.world_vanished_at + self.WORLD_GRACE - now)
+            waits.append(self.world_vanished_at + self.world_grace - now)
         return max(0.0, min(waits))
 
     def _try_step(self) -> bool:

@@ -4,6 +4,9 @@
     fleet figures RUN_DIR [--out DIR]            trajectories, errors and inputs as PNG and PDF
     fleet check SCENARIO                         validate a scenario
     fleet run SCENARIO [--in-process | --mode lockstep|realtime] [--record PATH] [--summary PATH] [--run-dir DIR]
+              [--place HOST=ID,ID,... --listen ENDPOINT [--keys DIR]]   pieces on other hosts
+    fleet keys HOST... [--dir DIR]               host credentials, made once (several hosts)
+    fleet host --name HOST --key FILE --connect ENDPOINT [--work DIR]   a host's daemon
     fleet router --listen ENDPOINT               one piece by hand (several hosts):
     fleet world  SCENARIO --connect ENDPOINT --run RUN [--mode ...] [--rtf X] [--expect recorder]
     fleet agent  SCENARIO --connect ENDPOINT --run RUN --robot ID [--mode ...]
@@ -66,6 +69,20 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="print no progress")
     run.add_argument("--insecure", action="store_true", help="no authentication or access control on the router")
     run.add_argument("--tls", action="store_true", help="the router listens on mutual TLS with a per-run CA")
+    run.add_argument("--place", action="append", default=[], metavar="HOST=ID,ID,...",
+                     help="run these robots (or world, recorder) on HOST, whose `fleet host` daemon serves the run; replaces [placement]")
+    run.add_argument("--listen", metavar="ENDPOINT", help="where other hosts reach this host's router, e.g. tcp/192.0.2.10:7447")
+    run.add_argument("--keys", type=Path, metavar="DIR", help="the hosts' key files (default ~/.config/formation-fleet/hosts)")
+
+    keys = sub.add_parser("keys", help="make host credentials for a fleet over several hosts (once)")
+    keys.add_argument("hosts", nargs="+", metavar="HOST")
+    keys.add_argument("--dir", type=Path, help="where (default ~/.config/formation-fleet/hosts)")
+
+    host = sub.add_parser("host", help="a host's daemon: starts and stops this host's pieces for a launcher")
+    host.add_argument("--name", required=True)
+    host.add_argument("--key", type=Path, required=True, help="this host's key file (from `fleet keys`)")
+    host.add_argument("--connect", required=True, metavar="ENDPOINT", help="the launcher's --listen endpoint")
+    host.add_argument("--work", type=Path, help="run directories (default ~/.local/state/formation-fleet/host/NAME)")
 
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
@@ -202,7 +219,10 @@ def _piece(args, scenario) -> int:
 
         from launch.security import read_credentials
 
+        from protocol.messages import set_clock_offset
+
         keys = Keys(args.run)
+        set_clock_offset(scenario.faults.clock_offset(args.robot if args.command == "agent" else args.command))
         auth = read_credentials(args.auth) if args.auth else None
         tls = None
         if args.tls:
@@ -231,7 +251,7 @@ def _piece(args, scenario) -> int:
                 log.info("done")
                 return 0
             if args.command == "agent":
-                from agents.process import Agent, AgentAbort
+                from agents.process import Agent, AgentAbort, DuplicateRobot
 
                 if args.robot not in {r.id for r in scenario.robots}:
                     print(f"fleet agent: --robot {args.robot!r} is not a robot of {scenario.name}", file=sys.stderr)
@@ -242,6 +262,9 @@ def _piece(args, scenario) -> int:
                 except AgentAbort as error:
                     log.error("%s", error)
                     return 1
+                except DuplicateRobot as error:
+                    print(f"fleet agent: {error}", file=sys.stderr)
+                    return 2
                 if args.robot in scenario.faults.ignore_stop:
                     log.warning("%s; test double: hanging instead of exiting", outcome)
                     while True:  # a process that will not stop: only SIGKILL ends it
@@ -261,6 +284,47 @@ def _piece(args, scenario) -> int:
         return 128 + stop.signum
 
 
+def _placed(scenario, flags: list[str]):
+    """The scenario with its placement replaced by --place HOST=ID,ID,... flags."""
+    import dataclasses
+
+    from launch.scenario import parse_placement
+
+    table: dict[str, list[str]] = {}
+    for flag in flags:
+        host, sep, pieces = flag.partition("=")
+        if not sep or not pieces:
+            raise ScenarioError(f"--place {flag}", "must be HOST=ID,ID,...")
+        table.setdefault(host, []).extend(p.strip() for p in pieces.split(","))
+    return dataclasses.replace(scenario, placement=parse_placement(table, {r.id for r in scenario.robots}, where="--place"))
+
+
+def _endpoint_ok(endpoint: str) -> bool:
+    scheme, _, rest = endpoint.partition("/")
+    address, _, port = rest.rpartition(":")
+    return scheme in ("tcp", "tls") and bool(address) and port.isdigit() and 0 < int(port) < 65536
+
+
+def _host(args) -> int:
+    from launch.hostd import run_host
+    from launch.hostkeys import KeyError_
+    from protocol.process import install_stop_handlers, process_logger
+
+    if not _endpoint_ok(args.connect):
+        print(f"fleet host: --connect {args.connect!r} must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT", file=sys.stderr)
+        return 2
+    log = process_logger(f"host-{args.name}")
+    install_stop_handlers(deadline=8.0)  # closing a run stops its pieces (1.5 s), the spawner (1.5 s) and the router
+    try:
+        return run_host(name=args.name, key_path=args.key, connect=args.connect, work=args.work, log=log)
+    except (KeyError_, ValueError) as error:
+        print(f"fleet host: {error}", file=sys.stderr)
+        return 2
+    except Stop as stop:
+        log.info("stopped by %s", stop)
+        return 128 + stop.signum
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "compare":
@@ -275,6 +339,23 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print("\n".join(str(p) for p in written))
         return 0
+    if args.command == "keys":
+        from launch.hostkeys import KeyError_, default_key_dir, make_keys
+
+        directory = args.dir or default_key_dir()
+        try:
+            written = make_keys(directory, args.hosts)
+        except KeyError_ as error:
+            print(f"fleet keys: {error}", file=sys.stderr)
+            return 2
+        for path in written:
+            print(f"{path}: copy it to host {path.stem} (mode 0600) and start `fleet host --name {path.stem} --key FILE --connect ...` there")
+        kept = [h for h in args.hosts if directory / f"{h}.host" not in written]
+        if kept:
+            print(f"kept the existing keys of {', '.join(kept)} in {directory}")
+        return 0
+    if args.command == "host":
+        return _host(args)
     if args.command == "list":
         from launch.scenario import shipped
 
@@ -303,11 +384,31 @@ def main(argv: list[str] | None = None) -> int:
             if not args.rtf > 0:
                 print("fleet run: --rtf must be > 0", file=sys.stderr)
                 return 2
+            if args.place:
+                scenario = _placed(scenario, args.place)
+            if scenario.placement and not args.listen:
+                print("fleet run: --listen ENDPOINT is needed to place pieces on other hosts (where they reach this host)", file=sys.stderr)
+                return 2
+            if scenario.placement and args.insecure:
+                print("fleet run: --insecure cannot place pieces on other hosts (their channel needs the host keys)", file=sys.stderr)
+                return 2
+            if args.listen and not _endpoint_ok(args.listen):
+                print(f"fleet run: --listen {args.listen!r} must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT", file=sys.stderr)
+                return 2
+            if args.listen and args.tls != args.listen.startswith("tls/"):
+                print("fleet run: --listen must be tls/... with --tls, and tcp/... without", file=sys.stderr)
+                return 2
+            from launch.hostkeys import KeyError_
+
             from launch.fleet import run_fleet
 
-            return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
+            try:
+                return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
                              rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
-                             secure=not args.insecure, tls=args.tls)
+                             secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys)
+            except KeyError_ as error:
+                print(f"fleet run: {error}", file=sys.stderr)
+                return 2
         return _piece(args, scenario)
     except ScenarioError as error:
         print(f"scenario error: {error}", file=sys.stderr)

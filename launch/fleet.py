@@ -21,14 +21,16 @@ import numpy as np
 
 from launch.runner import RunRecord
 from launch.scenario import Scenario
+from launch.hostkeys import default_key_dir, load_keys
+from launch.hosts import RemoteHost, host_files
 from launch.security import make_security, read_credentials
-from launch.tls import make_tls
+from launch.tls import make_ca, make_tls
 from launch.summary import build_summary, format_summary
 from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import Rejections, Tap, client_session, decode_observed
-from protocol.keys import Keys
+from protocol.keys import HostKeys, Keys
 from protocol.messages import MessageError
-from protocol.process import STOP_EXIT_CODES, Stop, install_stop_handlers, process_logger, settle_memory
+from protocol.process import STOP_EXIT_CODES, Stop, install_stop_handlers, instance_id, process_logger, settle_memory
 
 
 class BusRecord:
@@ -48,6 +50,7 @@ class BusRecord:
         self.rejected_by_robot: dict[str, dict[str, int]] = {}
         self.cpu_s: dict[str, list[tuple[int, float]]] = {rid: [] for rid in self.ids}  # (k, cpu_s): first and last
         self.leader_sources = {rid: ["missing"] * K for rid in self.ids}  # telemetry's leader_plan, per step
+        self.latency_ms: dict[str, list[float]] = {rid: [] for rid in self.ids}  # the world's, per command
         self.clock = None  # last clock message
         self.progress = 0  # the latest step whose pose was seen
         self.progress_at: float | None = None  # and when
@@ -88,6 +91,9 @@ class BusRecord:
             if message.k > self.progress:
                 self.progress, self.progress_at = message.k, time.monotonic()
             self.poses[message.k] = message.poses
+            for rid, ms in message.cmd_latency_ms.items():
+                if rid in self.latency_ms:
+                    self.latency_ms[rid].append(ms)
             if message.k > 0 and message.applied is not None:
                 self.applied[message.k - 1] = message.applied
         elif family == "decision" and 0 <= message.k < K:
@@ -139,7 +145,9 @@ def _run_id(scenario: Scenario) -> str:
 
 def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
               run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool, secure: bool = True,
-              tls: bool = False) -> int:
+              tls: bool = False, listen: str | None = None, key_dir: Path | None = None) -> int:
+    """`listen` (tcp/ADDR:PORT or tls/...): the endpoint other hosts reach this host's router at,
+    needed when the scenario places pieces on other hosts; `key_dir`: their host keys."""
     log = process_logger("launcher")
     install_stop_handlers(deadline=6.0)  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
     run_id = _run_id(scenario)
@@ -148,15 +156,21 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     record = record if record is not None else run_dir / "run.rrd"
     summary_path = summary_path if summary_path is not None else run_dir / "summary.json"
     keys = Keys(run_id)
+    placement = {host: list(pieces) for host, pieces in scenario.placement}
+    host_keys = load_keys(key_dir or default_key_dir(), list(placement)) if placement else {}
     port = free_port()
     endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
     common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
-    certificates = make_tls(run_dir / "tls") if tls else None
+    listen_host = listen.split("/", 1)[1].rsplit(":", 1)[0] if listen else None
+    certificates = (make_tls(run_dir / "tls", hosts=("127.0.0.1", "localhost", *([listen_host] if listen_host else [])),
+                             ca=make_ca(key_dir or default_key_dir()) if placement else None) if tls else None)
     client_tls = certificates.client_config() if certificates else None
     if certificates:
         common += ["--tls", str(run_dir / "tls")]
     security = (make_security(run_dir, run_id, [r.id for r in scenario.robots], endpoint, tls=client_tls,
-                              router_tls=certificates.router_config() if certificates else None) if secure else None)
+                              router_tls=certificates.router_config() if certificates else None, placement=placement,
+                              hosts=list(placement), host_passwords={h: k.zenoh_password for h, k in host_keys.items()},
+                              zid=secrets.token_hex(8) if placement else None) if secure else None)
     router_config = security.router_config if security else None
     if certificates and not security:
         router_config = run_dir / "router.json5"
@@ -164,30 +178,56 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
 
     def auth(user: str) -> list[str]:
         return ["--auth", str(security.credentials[user])] if security else []
+    remote = ["{scenario}", "--connect", "{connect}", "--run", run_id, *[a for o in overrides for a in ("--set", o)],
+              *(["--tls", "{dir}/tls"] if certificates else [])]
+
+    def piece(piece_id: str, args: list[str], user: str) -> tuple[list[str], str | None]:
+        """(args, host) of a piece: on its host, with that host's paths and router."""
+        host = scenario.host_of(piece_id)
+        if host is None:
+            return [*args[:1], *common, *auth(user), *args[1:]], None
+        return [*args[:1], *remote, "--auth", f"{{dir}}/{user}.json", *args[1:]], host
     supervisor = Supervisor(run_dir)
-    print(f"run {run_id}: {len(scenario.robots)} robots, {mode}, router {endpoint}, run directory {run_dir}", file=sys.stderr)
+    print(f"run {run_id}: {len(scenario.robots)} robots, {mode}, router {endpoint}{' and ' + listen if listen else ''}, "
+          f"run directory {run_dir}", file=sys.stderr)
     stopped: str | None = None  # the signal that stopped the launcher
     outcome = "incomplete"
     bus = BusRecord(scenario, keys, log)
     watch = Watch(scenario, supervisor, bus, mode=mode, quiet=quiet)
+    hosts: dict[str, RemoteHost] = {}
+    started_at = time.monotonic()
     try:
-        router = supervisor.start("router", ["router", "--listen", endpoint, *(["--config", str(router_config)] if router_config else [])])
+        router = supervisor.start("router", ["router", "--listen", endpoint, *(["--listen", listen] if listen else []),
+                                             *(["--config", str(router_config)] if router_config else [])])
         if not wait_for_port(port, 20.0):
             raise RuntimeError(f"the router did not open {endpoint} (see {router.log_path})")
-        run_info = {"run": run_id, "router": endpoint, "scenario": scenario.name, "scenario_path": str(Path(scenario_path).resolve()),
-                    "overrides": list(overrides), "mode": mode, "secure": security is not None,
-                    "observer": str(security.observer_config) if security else None}
+        run_info = {"run": run_id, "router": endpoint, "listen": listen, "scenario": scenario.name,
+                    "scenario_path": str(Path(scenario_path).resolve()), "overrides": list(overrides), "mode": mode,
+                    "secure": security is not None, "observer": str(security.observer_config) if security else None,
+                    "placement": placement}
         (run_dir / "run.json").write_text(json.dumps(run_info) + "\n")  # for observers: written once the router listens
         supervisor.start_spawner(scenario_path, overrides)  # it imports and builds while the recorder starts
-        recorder = supervisor.start("recorder", ["record", *common, *auth("recorder"), "--out", str(record)])
-        for r in scenario.robots:
-            supervisor.start(f"agent-{r.id}", ["agent", *common, *auth(f"robot-{r.id}"), "--robot", r.id, "--mode", mode,
-                                               "--rtf", str(rtf)], fork=True)
         with client_session(endpoint, read_credentials(security.credentials["launcher"]) if security else None, client_tls) as session:
             try:
+                if placement:
+                    launcher_token = session.liveliness().declare_token(HostKeys.launcher(instance_id()))  # noqa: F841 (held)
+                    for host, pieces in placement.items():
+                        hosts[host] = supervisor.hosts[host] = _open_host(
+                            host, host_keys[host], session, run_id, log, listen=listen, scenario_path=scenario_path,
+                            overrides=overrides, security=security, pieces=pieces, tls_dir=run_dir / "tls" if certificates else None)
+                args, host = piece("recorder", ["record", "--out", str(record) if scenario.host_of("recorder") is None
+                                                else "{run}/run.rrd"], "recorder")
+                recorder = supervisor.start("recorder", args, host=host)
+                for r in scenario.robots:
+                    args, host = piece(r.id, ["agent", "--robot", r.id, "--mode", mode, "--rtf", str(rtf)], f"robot-{r.id}")
+                    supervisor.start(f"agent-{r.id}", args, fork=True, host=host)
                 bus.subscribe(session)
-                world = supervisor.start("world", ["world", *common, *auth("world"), "--mode", mode, "--rtf", str(rtf),
-                                                   "--expect", "recorder", "--timing", str(run_dir / "timing.json")], fork=True)
+                args, host = piece("world", ["world", "--mode", mode, "--rtf", str(rtf), "--expect", "recorder", "--timing",
+                                             str(run_dir / "timing.json") if scenario.host_of("world") is None
+                                             else "{run}/timing.json"], "world")
+                world = supervisor.start("world", args, fork=True, host=host)
+                if placement:
+                    _print_placement(scenario, hosts)
                 settle_memory()
                 outcome = watch.run(world)
                 if outcome == "done":
@@ -198,6 +238,8 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
                 stopped = _stopping(stop)
             finally:
                 _teardown(supervisor, router=False)  # on any outcome or stop, before this session closes
+                for remote_host in hosts.values():
+                    remote_host.close()
     except Stop as stop:
         stopped = _stopping(stop)
     except RuntimeError as error:
@@ -206,19 +248,71 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         _teardown(supervisor)
     failures = supervisor.failed()
     for child in failures:
-        print(f"{child.name} (pid {child.pid}) ended with {child.describe_exit()}; log: {child.log_path}", file=sys.stderr)
+        where = f" on host {child.host}" if child.host else ""
+        print(f"{child.name} (pid {child.pid}{where}) ended with {child.describe_exit()}; log: {child.log_path}", file=sys.stderr)
     summary = None
     if bus.clock is not None:
         summary = _summary(scenario, bus, supervisor, watch, mode=mode, run_id=run_id,
                            outcome=f"stopped by {stopped}" if stopped else outcome)
+        if placement:
+            summary["hosts"] = _hosts_summary(scenario, bus, hosts, started_at)
         summary_path.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
         write_trace(run_dir / "trace.npz", bus.run_record())
         print(format_summary(summary))
-        print(f"summary: {summary_path}\nrecording: {record}")
+        if placement:
+            print(_format_hosts(summary["hosts"]))
+        print(f"summary: {summary_path}\nrecording: {record if scenario.host_of('recorder') is None else 'on host ' + scenario.host_of('recorder')}")
     if stopped:
         return 130 if stopped == "SIGINT" else 143
     ok = outcome == "done" and not failures and summary is not None and summary["complete"]
     return 0 if ok else 1
+
+
+def _open_host(host, key, session, run_id, log, *, listen, scenario_path, overrides, security, pieces, tls_dir) -> RemoteHost:
+    """Wait for host's daemon, measure the channel, hand it the run (its router, files, spawner)."""
+    remote = RemoteHost(host, key, session, run_id, log)
+    remote.wait_connected(listen)
+    config, files = host_files(scenario_path, security, run_id, host, pieces, listen, tls_dir=tls_dir, world_here="world" in pieces)
+    remote.request("open", timeout=60.0, files=files, router=config, tls=tls_dir is not None, overrides=list(overrides),
+                   spawn=any(p != "recorder" for p in pieces))
+    remote.round_trip = remote.round_trip_ms()
+    return remote
+
+
+def _print_placement(scenario: Scenario, hosts: dict[str, RemoteHost]) -> None:
+    where: dict[str, list[str]] = {}
+    for piece in ["world", "recorder", *(r.id for r in scenario.robots)]:
+        where.setdefault(scenario.host_of(piece) or "this host", []).append(piece if piece in ("world", "recorder") else f"robot {piece}")
+    for host, pieces in where.items():
+        rtt = f" (channel round trip {hosts[host].round_trip:.2f} ms)" if host in hosts else ""
+        print(f"  {host}: {', '.join(pieces)}{rtt}", file=sys.stderr)
+
+
+def _hosts_summary(scenario: Scenario, bus: "BusRecord", hosts: dict[str, RemoteHost], origin: float) -> dict:
+    """Per host (and "this host"): its pieces, the times it was unreachable (s since the launcher
+    started), the channel's round trip and the world's command latency of its robots."""
+    out = {}
+    for host in ["this host", *hosts]:
+        robots = [r.id for r in scenario.robots if (scenario.host_of(r.id) or "this host") == host]
+        latency = [x for rid in robots for x in bus.latency_ms[rid]]
+        entry = {"pieces": [p for p in ("world", "recorder") if (scenario.host_of(p) or "this host") == host] + robots,
+                 "cmd_latency_ms": {"median": float(np.median(latency)), "p99": float(np.percentile(latency, 99))} if latency else None}
+        if host in hosts:
+            entry.update(unreachable_s=hosts[host].unreachable_s(origin), round_trip_ms=hosts[host].round_trip,
+                         rejected_reports=hosts[host].rejected)
+        out[host] = entry
+    return out
+
+
+def _format_hosts(hosts: dict) -> str:
+    lines = ["host        pieces                          cmd latency ms med/p99  channel rtt ms  unreachable (s)"]
+    for host, entry in hosts.items():
+        latency = entry["cmd_latency_ms"]
+        lat = f"{latency['median']:.2f}/{latency['p99']:.2f}" if latency else "-"
+        rtt = f"{entry['round_trip_ms']:.2f}" if "round_trip_ms" in entry else "-"
+        away = ", ".join(f"{a}-{b if b is not None else 'end'}" for a, b in entry.get("unreachable_s", [])) or "-"
+        lines.append(f"{host:<11} {', '.join(entry['pieces']):<31} {lat:>22}  {rtt:>14}  {away}")
+    return "\n".join(lines)
 
 
 def write_trace(path: Path, record: RunRecord) -> None:
@@ -258,6 +352,7 @@ def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *
         summary["late_commands"] = dict(bus.clock.late)
         summary["missing_commands"] = dict(bus.clock.missing)
     summary["lost_robots"] = dict(bus.clock.lost)
+    summary["rejoined_robots"] = dict(bus.clock.rejoined)
     summary["restarts"] = dict(watch.restarts)
     summary["rejected_messages"] = {**bus.rejected_by_robot, "world": dict(bus.clock.rejected), "launcher": bus.rejections.nonzero()}
     summary["processes"] = supervisor.resources()

@@ -89,6 +89,10 @@ class Faults:
     links: tuple[tuple[str, Link], ...] = ()  # (family, Link)
     stalls: tuple[Stall, ...] = ()
     ignore_stop: tuple[str, ...] = ()  # test double: these robots' processes ignore SIGINT and SIGTERM and never exit
+    clock_offsets: tuple[tuple[str, float], ...] = ()  # test double: (piece, s) this piece's stamps are off by (a host's clock)
+
+    def clock_offset(self, piece: str) -> float:
+        return dict(self.clock_offsets).get(piece, 0.0)
 
     def link(self, family: str) -> Link | None:
         return dict(self.links).get(family)
@@ -99,6 +103,10 @@ class Supervision:
     restart: str = "never"  # or "on-failure": relaunch an agent that dies
     max_restarts: int = 3  # at most this many restarts ...
     window: float = 60.0  # ... within this many seconds, then give up and report
+    rejoin_within: float = 5.0  # s: real time, how long an agent that lost sight of the world waits for it to come back
+
+
+PIECES = ("world", "recorder")  # what a placement may name besides robot ids
 
 
 @dataclass(frozen=True)
@@ -111,6 +119,11 @@ class Scenario:
     graph: FormationGraph
     faults: Faults = Faults()
     supervision: Supervision = Supervision()
+    placement: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (host, pieces): where `fleet run` starts them
+
+    def host_of(self, piece: str) -> str | None:
+        """The host a piece (a robot id, "world" or "recorder") is placed on; None: the launcher's."""
+        return next((host for host, pieces in self.placement if piece in pieces), None)
 
     @property
     def steps(self) -> int:
@@ -380,7 +393,7 @@ def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
 
 def parse(raw: dict) -> Scenario:
     """Validate raw TOML tables into a Scenario."""
-    _check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision"), "")
+    _check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement"), "")
     head = _table(_require(raw, "scenario", "scenario"), "scenario")
     _check_keys(head, ("name", "description", "dt", "duration"), "scenario")
     name = _string(_require(head, "name", "scenario.name"), "scenario.name")
@@ -409,7 +422,8 @@ def parse(raw: dict) -> Scenario:
             raise ScenarioError(f"robots.{root}.controller", f"the root robot {root!r} must be scripted, got {robot_by_id(robots, root).controller!r}")
     ids = {r.id for r in robots}
     scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph,
-                        faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})))
+                        faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})),
+                        placement=parse_placement(raw.get("placement", {}), ids))
     for r in robots:
         if r.leader is not None and r.mpc is not None:
             available = scenario.plan_length(r.leader)
@@ -420,7 +434,7 @@ def parse(raw: dict) -> Scenario:
 
 def _faults(raw: Any, ids: set[str]) -> Faults:
     table = _table(raw, "faults")
-    _check_keys(table, ("seed", "links", "stall", "ignore_stop"), "faults")
+    _check_keys(table, ("seed", "links", "stall", "ignore_stop", "clock_offset"), "faults")
     seed = _integer(table.get("seed", 0), "faults.seed")
     links = []
     for family, spec in _table(table.get("links", {}), "faults.links").items():
@@ -451,12 +465,39 @@ def _faults(raw: Any, ids: set[str]) -> Faults:
     ignore = table.get("ignore_stop", [])
     if not isinstance(ignore, list) or any(r not in ids for r in ignore):
         raise ScenarioError("faults.ignore_stop", f"must be a list of robot ids, got {ignore!r}")
-    return Faults(seed=seed, links=tuple(links), stalls=tuple(stalls), ignore_stop=tuple(ignore))
+    offsets = []
+    for piece, seconds in _table(table.get("clock_offset", {}), "faults.clock_offset").items():
+        if piece not in ids and piece != "world":
+            raise ScenarioError(f"faults.clock_offset.{piece}", "must name a robot or the world")
+        offsets.append((piece, _number(seconds, f"faults.clock_offset.{piece}")))
+    return Faults(seed=seed, links=tuple(links), stalls=tuple(stalls), ignore_stop=tuple(ignore), clock_offsets=tuple(offsets))
+
+
+def parse_placement(raw: Any, ids: set[str], where: str = "placement") -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """[placement] HOST = ["3", "4", "world"]: host names are key chunks; each robot id, "world"
+    or "recorder" on one host at most (the rest run on the launcher's host)."""
+    table = _table(raw, where)
+    placed: dict[str, str] = {}
+    hosts = []
+    for host, pieces in table.items():
+        field = f"{where}.{host}"
+        if not NAME.match(host):
+            raise ScenarioError(field, "a host name is 1-64 characters of A-Z a-z 0-9 _ -")
+        if not isinstance(pieces, list) or not pieces or not all(isinstance(p, str) for p in pieces):
+            raise ScenarioError(field, f"must be a non-empty list of robot ids (or \"world\", \"recorder\"), got {_describe(pieces)}")
+        for piece in pieces:
+            if piece not in ids and piece not in PIECES:
+                raise ScenarioError(field, f"unknown robot {piece!r}")
+            if piece in placed:
+                raise ScenarioError(field, f"{piece!r} is placed on {placed[piece]!r} already")
+            placed[piece] = host
+        hosts.append((host, tuple(pieces)))
+    return tuple(hosts)
 
 
 def _supervision(raw: Any) -> Supervision:
     table = _table(raw, "supervision")
-    _check_keys(table, ("restart", "max_restarts", "window"), "supervision")
+    _check_keys(table, ("restart", "max_restarts", "window", "rejoin_within"), "supervision")
     restart = _string(table.get("restart", "never"), "supervision.restart")
     if restart not in RESTART_POLICIES:
         raise ScenarioError("supervision.restart", f"must be one of {', '.join(RESTART_POLICIES)}, got {restart!r}")
@@ -464,7 +505,10 @@ def _supervision(raw: Any) -> Supervision:
     if max_restarts < 0:
         raise ScenarioError("supervision.max_restarts", f"must be >= 0, got {max_restarts}")
     window = _positive(_number(table.get("window", 60.0), "supervision.window"), "supervision.window")
-    return Supervision(restart=restart, max_restarts=max_restarts, window=window)
+    rejoin = _number(table.get("rejoin_within", 5.0), "supervision.rejoin_within")
+    if rejoin < 0:
+        raise ScenarioError("supervision.rejoin_within", f"must be >= 0 seconds, got {rejoin}")
+    return Supervision(restart=restart, max_restarts=max_restarts, window=window, rejoin_within=rejoin)
 
 
 def robot_by_id(robots, rid: str) -> RobotConfig:

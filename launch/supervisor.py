@@ -134,12 +134,16 @@ class Child:
     stop_requested: bool = False  # the supervisor asked it to stop
     replaced: bool = False  # restarted: a new instance took its place
     forked: bool = False  # forked by the spawner, which reaps it
+    host: str | None = None  # runs on this host (launch/hosts.py), None: here
+    unreported: bool = False  # its host was unreachable when the run ended: how it ended is not known
     rss_mb: list[tuple[float, float]] = field(default_factory=list)  # (monotonic s, resident MB) samples
 
     @property
     def failed(self) -> bool:
         """Ended badly: a non-zero exit that the supervisor did not ask for, or ignoring a stop."""
         code = self.returncode
+        if self.unreported:
+            return True
         if code is None or code == 0 or self.replaced:
             return False
         return self.killed or not (self.stop_requested and code in STOP_EXIT_CODES)
@@ -154,6 +158,8 @@ class Child:
 
     def describe_exit(self) -> str:
         code = self.returncode
+        if self.unreported:
+            return f"not reported (host {self.host} unreachable)"
         if code is None:
             return "running"
         if code == -signal.SIGALRM:
@@ -169,6 +175,7 @@ class Supervisor:
         self.children: list[Child] = []
         self.spawner: Spawner | None = None
         self._spawner_child: Child | None = None
+        self.hosts: dict = {}  # host name -> launch.hosts.RemoteHost
 
     def start_spawner(self, scenario_path: str, overrides: list[str]) -> Child:
         """Start the zygote; `start(..., fork=True)` then forks pieces from it."""
@@ -176,9 +183,13 @@ class Supervisor:
         self._spawner_child = self._add(Child("spawner", self.spawner.process, self.run_dir / "spawner.log"))
         return self._spawner_child
 
-    def start(self, name: str, args: list[str], *, fork: bool = False) -> Child:
-        """A piece `fleet ARGS...`, forked by the spawner if `fork` and one runs, else a new interpreter."""
+    def start(self, name: str, args: list[str], *, fork: bool = False, host: str | None = None) -> Child:
+        """A piece `fleet ARGS...`, forked by the spawner if `fork` and one runs, else a new
+        interpreter; on `host`, by that host's daemon (its log comes back when it ends)."""
         log_path = self.run_dir / f"{name}.log"
+        if host is not None:
+            process = self.hosts[host].fork(name, list(args), log_path, fork=fork)
+            return self._add(Child(name, process, log_path, args=list(args), forked=True, host=host))
         if fork and self.spawner is not None:
             return self._add(Child(name, self.spawner.fork(name, list(args), log_path), log_path, args=list(args), forked=True))
         with open(log_path, "wb") as log:
@@ -192,13 +203,21 @@ class Supervisor:
     def _add(self, child: Child) -> Child:
         self.children.append(child)
         pids, partial = self.run_dir / "pids.json", self.run_dir / "pids.tmp"  # replaced whole: never read half-written
-        partial.write_text(json.dumps({c.name: c.pid for c in self.children}, indent=1) + "\n")
+        partial.write_text(json.dumps({c.name: c.pid for c in self.children if c.host is None}, indent=1) + "\n")
         partial.replace(pids)
         return child
 
     def poll(self, child: Child) -> int | None:
         """Reap the child if it has exited (keeping its rusage); its return code or None."""
         if child.returncode is not None:
+            return child.returncode
+        if child.host is not None:
+            remote = self.hosts[child.host]
+            remote.poll()
+            ended = remote.exits.get(child.pid)
+            if ended is not None:
+                child.process.returncode = ended["code"]
+                child.cpu_s, child.maxrss_mb, child.killed = ended["cpu_s"], ended["maxrss_mb"], ended["killed"]
             return child.returncode
         if child.forked:
             self.spawner.poll()
@@ -220,9 +239,13 @@ class Supervisor:
         child.maxrss_mb = usage.ru_maxrss / 1024.0
         return child.returncode
 
+    def _waitable(self, child: Child) -> bool:
+        """Running, and its end can be known (not on a host that is unreachable now)."""
+        return self.poll(child) is None and (child.host is None or self.hosts[child.host].reachable)
+
     def wait(self, children: list[Child], timeout: float) -> bool:
         deadline = time.monotonic() + timeout
-        while any(self.poll(c) is None for c in children):
+        while any(self._waitable(c) for c in children):
             if time.monotonic() > deadline:
                 return False
             time.sleep(0.02)
@@ -235,7 +258,19 @@ class Supervisor:
 
     def stop(self, children: list[Child], *, grace: float = 1.5) -> None:
         """SIGTERM each running child (the spawner: close its input, on which it stops its own
-        children and exits 0), wait up to `grace` seconds, then SIGKILL the rest."""
+        children and exits 0), wait up to `grace` seconds, then SIGKILL the rest. Children on
+        other hosts: their daemons do the same; those on an unreachable host are marked
+        `unreported` (how they ended cannot be known)."""
+        remote = [c for c in children if c.host is not None and self.poll(c) is None]
+        for host in sorted({c.host for c in remote}):
+            mine = [c for c in remote if c.host == host]
+            for child in mine:
+                child.stop_requested = True
+            self.hosts[host].stop([c.pid for c in mine], grace)
+            for child in mine:
+                if self.poll(child) is None and not self.hosts[host].reachable:
+                    child.unreported = True
+        children = [c for c in children if c.host is None]
         for child in children:
             if self.poll(child) is None:
                 child.stop_requested = True
@@ -260,7 +295,7 @@ class Supervisor:
         """Note every running child's resident memory (from /proc, in MB)."""
         now, page = time.monotonic(), os.sysconf("SC_PAGE_SIZE")
         for child in self.children:
-            if child.returncode is None:
+            if child.returncode is None and child.host is None:  # (another host's pids are not ours to read)
                 try:
                     resident = int(Path(f"/proc/{child.pid}/statm").read_text().split()[1])
                 except (OSError, IndexError, ValueError):
@@ -270,7 +305,7 @@ class Supervisor:
     def resources(self, warm_up: float = 60.0) -> dict[str, dict]:
         """Per child: exit, CPU, peak resident memory (kernel's rusage) and the memory samples:
         first, after `warm_up` seconds (or halfway, in a shorter run), last, and their growth."""
-        return {c.name: {"pid": c.pid, "exit": c.describe_exit(), "cpu_s": c.cpu_s, "maxrss_mb": c.maxrss_mb,
+        return {c.name: {"pid": c.pid, "host": c.host, "exit": c.describe_exit(), "cpu_s": c.cpu_s, "maxrss_mb": c.maxrss_mb,
                          "rss_mb": _memory(c.rss_mb, warm_up), "killed_after_grace": c.killed, "restarted": c.replaced,
                          "stopped_by_launcher": c.stop_requested, "failed": c.failed} for c in self.children}
 

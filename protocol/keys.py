@@ -7,8 +7,13 @@
                                                                    Decision: u(k), plan u_hat(.; k+1) (step 2d), telemetry
     fleet/<run>/alive/<role>/<id>/<instance>   liveliness tokens (role: world, robot, recorder)
 
-`<run>` keeps runs that share a router apart; `<instance>` (random per process) keeps a
-duplicate process from masking a dead one.
+    fleet/_hosts/<host>/request           launcher -> host daemon    sealed requests (launch/hostkeys.py)
+    fleet/_hosts/<host>/report            host daemon -> launcher    sealed replies and exit reports
+    fleet/_hosts/<host>/alive/<instance>  liveliness token of host <host>'s daemon
+    fleet/_hosts/launcher/<instance>      liveliness token of the launcher (a daemon stops its pieces without it)
+
+`<run>` keeps runs that share a router apart (a run id never starts with "_"); `<instance>`
+(host, pid and a random part per process) keeps a duplicate process from masking a dead one.
 
 Messages per robot and step: the world puts 1 (its Pose) and 1/N (Poses); the robot receives
 its Pose and its leader's Decision and puts 1 Decision, which the router delivers to the
@@ -41,6 +46,8 @@ class Keys:
 
     def __post_init__(self):
         check_name(self.run, "run id")
+        if self.run.startswith("_"):
+            raise ValueError(f"run id {self.run!r} must not start with '_' (fleet/_hosts is the hosts' channel)")
 
     @property
     def prefix(self) -> str:
@@ -110,3 +117,37 @@ class Keys:
         if len(parts) != 6 or parts[:3] != [ROOT, self.run, "alive"] or not all(NAME.match(p) for p in parts[3:]):
             return None
         return parts[3], parts[4], parts[5]
+
+
+HOSTS = f"{ROOT}/_hosts"
+
+
+@dataclass(frozen=True)
+class HostKeys:
+    """The channel between the launcher and one host's daemon."""
+
+    host: str
+
+    def __post_init__(self):
+        check_name(self.host, "host name")
+
+    @property
+    def request(self) -> str:
+        return f"{HOSTS}/{self.host}/request"
+
+    @property
+    def report(self) -> str:
+        return f"{HOSTS}/{self.host}/report"
+
+    def alive(self, instance: str) -> str:
+        return f"{HOSTS}/{self.host}/alive/{instance}"
+
+    @property
+    def alive_any(self) -> str:
+        return f"{HOSTS}/{self.host}/alive/*"
+
+    @staticmethod
+    def launcher(instance: str) -> str:
+        return f"{HOSTS}/launcher/{instance}"
+
+    LAUNCHER_ANY = f"{HOSTS}/launcher/*"

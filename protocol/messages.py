@@ -34,7 +34,7 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 MAX_PAYLOAD = 64 * 1024  # bytes; the largest real message (the poses of 64 robots) is under 2 KiB
 MAX_STEP = 10**9
 MAX_ENTRIES = 4096  # entries of a map (robots of a run); the payload limit bounds it too
@@ -117,7 +117,8 @@ class Clock(Message):
     """World -> all, on world/clock: "start" before step 0, then "done" (after the final poses)
     or "abort" (with `detail`). late/missing: per-robot command counts (real-time mode);
     rejected: bad messages the world dropped, by reason; lost: robots whose liveliness token
-    vanished, with the step at which the world noticed (the last loss of each)."""
+    vanished, with the step at which the world noticed (the last loss of each); rejoined:
+    robots that came back after a loss, with the step (the last return of each)."""
 
     TYPE: ClassVar[str] = "clock"
     phase: str
@@ -126,14 +127,27 @@ class Clock(Message):
     missing: dict[str, int]
     rejected: dict[str, int]
     lost: dict[str, int]
+    rejoined: dict[str, int]
     detail: str
 
 
 TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Pose, Poses, Decision, Clock)}
 
 
+_CLOCK_OFFSET_NS = 0  # test double (scenario faults.clock_offset): this process's wall clock is off by this much
+
+
+def set_clock_offset(seconds: float) -> None:
+    """Shift the stamps this process puts on its messages, as if its host's clock were off."""
+    global _CLOCK_OFFSET_NS
+    _CLOCK_OFFSET_NS = int(seconds * 1e9)
+
+
 def now_ns() -> int:
-    return time.time_ns()
+    """The sender's wall clock, for `stamp_ns`. Receivers on other hosts must not compare it
+    with their own clocks (nothing in the fleet does: ages are judged by steps and by local
+    receive times, agents/process.py)."""
+    return time.time_ns() + _CLOCK_OFFSET_NS
 
 
 # ---------------------------------------------------------------- encoding
@@ -164,7 +178,7 @@ def encode(message: Message) -> bytes:
                     rejected=dict(message.rejected))
     elif isinstance(message, Clock):
         body.update(phase=message.phase, steps=message.steps, late=dict(message.late), missing=dict(message.missing),
-                    rejected=dict(message.rejected), lost=dict(message.lost), detail=message.detail)
+                    rejected=dict(message.rejected), lost=dict(message.lost), rejoined=dict(message.rejoined), detail=message.detail)
     else:
         raise TypeError(type(message))
     return msgpack.packb(body, use_bin_type=True)
@@ -258,7 +272,7 @@ _KEYS = {
     "poses": frozenset((*_COMMON, "poses", "applied", "cmd_latency_ms")),
     "decision": frozenset((*_COMMON, "u", "plan", "mode", "cost", "solve_ms", "status", "errors", "leader_plan", "step_ms",
                            "cpu_s", "rejected")),
-    "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "detail")),
+    "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "rejoined", "detail")),
 }
 
 
@@ -314,7 +328,7 @@ def _clock(body: dict, subject: str, rows) -> Clock:
     return Clock(k=k, t=t, sender=sender, stamp_ns=stamp, phase=_str(body["phase"], "phase", CLOCK_PHASES),
                  steps=_int(body["steps"], "steps"), late=_counts(body["late"], "late"),
                  missing=_counts(body["missing"], "missing"), rejected=_counts(body["rejected"], "rejected"),
-                 lost=_counts(body["lost"], "lost"), detail=_str(body["detail"], "detail", limit=1024))
+                 lost=_counts(body["lost"], "lost"), rejoined=_counts(body["rejoined"], "rejoined"), detail=_str(body["detail"], "detail", limit=1024))
 
 
 _DECODERS = {"pose": _pose, "poses": _poses, "decision": _decision, "clock": _clock}

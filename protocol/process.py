@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import secrets
+import socket
 import signal
 import sys
 
@@ -112,10 +113,20 @@ def die_with_parent() -> None:
         sys.exit(1)
 
 
+HOST_ENV = "FLEET_HOST"  # the host's name in a fleet over several hosts (set by `fleet host` for its pieces)
+
+
+def host_name() -> str:
+    """This host's name as the fleet knows it: FLEET_HOST, else the machine's host name."""
+    name = os.environ.get(HOST_ENV) or socket.gethostname() or "host"
+    return "".join(ch if ch.isalnum() or ch in "-_" else "-" for ch in name)[:32]
+
+
 def instance_id() -> str:
-    """A random id for this process's liveliness token: a second process with the same role
-    and id gets another token key and cannot mask this one."""
-    return secrets.token_hex(6)
+    """An id for this process's liveliness token: host, pid and a random part, so a second
+    process with the same role and id gets another token key and cannot mask this one, and a
+    refused duplicate can be told where the live one runs."""
+    return f"{host_name()}-{os.getpid()}-{secrets.token_hex(3)}"
 
 
 class SchedProbe:

@@ -18,7 +18,7 @@ def template(family: str, subject: str, k: int, rows: int):
     message = {
         "pose": lambda: Pose(**common, sender="world", robot=subject, pose=(0.0, 0.0, 0.0), u_applied=None, measured={}),
         "poses": lambda: Poses(**common, sender="world", poses=np.zeros((rows, 3)), applied=None, cmd_latency_ms={}),
-        "clock": lambda: Clock(**common, sender="world", phase="start", steps=1, late={}, missing={}, rejected={}, lost={}, detail=""),
+        "clock": lambda: Clock(**common, sender="world", phase="start", steps=1, late={}, missing={}, rejected={}, lost={}, rejoined={}, detail=""),
         "decision": lambda: Decision(**common, sender=subject, u=(30.0, 0.0), plan=np.full((rows, 2), 30.0), mode="mpc", cost=0.0,
                                      solve_ms=0.1, status="", errors=ERRORS, leader_plan="received", step_ms=0.1, cpu_s=0.0,
                                      rejected={}),

@@ -23,7 +23,7 @@ SAMPLES = {  # (message, key subject, rows)
                           solve_ms=0.3, status="converged", errors=ERRORS, leader_plan="received", step_ms=0.5, cpu_s=1.0,
                           rejected={"msgpack": 2}), "2", 6),
     "clock": (Clock(k=0, t=0.0, sender="world", stamp_ns=now_ns(), phase="start", steps=300, late={}, missing={}, rejected={},
-                    lost={}, detail=""), "world", None),
+                    lost={}, rejoined={}, detail=""), "world", None),
 }
 
 

@@ -67,6 +67,8 @@ class World:
         self.instances: dict[tuple[str, str], set[str]] = {}  # (role, id) -> live instance ids
         self.lost: dict[str, int] = {}  # robot -> step at which its last token vanished
         self.lost_ns: dict[str, int] = {}
+        self.rejoined: dict[str, int] = {}  # robot -> step at which an instance of it came back after a loss
+        self.duplicates = 0  # tokens of a second instance of a live robot (it refuses to run: agents/process.py)
         self.k = 0
         self.loop_s: float | None = None
         # per step, preallocated (a long run adds no objects): poses out (monotonic ns, wall ns),
@@ -91,7 +93,7 @@ class World:
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
         message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
                         steps=self.scenario.steps, late=self.late, missing=self.missing,
-                        rejected=self.rejections.nonzero(), lost=self.lost, detail=detail)
+                        rejected=self.rejections.nonzero(), lost=self.lost, rejoined=self.rejoined, detail=detail)
         self._clock_pub.put(encode(message))
         if phase in ("done", "abort"):
             # the process closes its session next, and a close can drop what is still in Zenoh's
@@ -160,7 +162,11 @@ class World:
         live = self.instances.setdefault((role, ident), set())
         if appeared:
             if role == "robot" and not live and ident in self.lost:
+                self.rejoined[ident] = self.k
                 self.log.warning("robot %s is back (instance %s) at step %d", ident, instance, self.k)
+            elif role == "robot" and live and instance not in live:
+                self.duplicates += 1  # it sees the live instance's token and exits 2 before it sends anything
+                self.log.warning("a second instance %s of robot %s while %s is live", instance, ident, ", ".join(sorted(live)))
             live.add(instance)
         else:
             live.discard(instance)
@@ -181,6 +187,7 @@ class World:
                 raise WorldAbort(f"participants missing after {self.timeout:.0f} s: {missing}")
             self._drain(0.1, 0)
         self.lost.clear()
+        self.rejoined.clear()
         self.ready_ns = time.monotonic_ns()
         self.log.info("all %d robots%s are up", len(self.ids), " and " + ", ".join(self.expect) if self.expect else "")
 
@@ -229,7 +236,9 @@ class World:
             held = inputs
             applied = inputs
             self._applied = k + 1
-            self._latency_ms = {rid: (recv - stamp) / 1e6 for rid, (_, recv, stamp) in self._cmds.pop(k, {}).items()}
+            # from the poses going out to each command coming in, both on this host's clock (a
+            # sender's stamp is its own host's clock: never compared with ours)
+            self._latency_ms = {rid: (recv - out_wall) / 1e6 for rid, (_, recv, _) in self._cmds.pop(k, {}).items()}
             poses = step_poses(poses, inputs, dt)
         self.k = K
         self._publish_poses(K, poses, applied)  # the robots end on it: from here a vanishing token is no loss
