@@ -222,7 +222,10 @@ def _piece(args, scenario) -> int:
         from protocol.messages import set_clock_offset
 
         keys = Keys(args.run)
-        set_clock_offset(scenario.faults.clock_offset(args.robot if args.command == "agent" else args.command))
+        offset = scenario.faults.clock_offset(args.robot if args.command == "agent" else args.command)
+        if offset:
+            log.warning("test double (faults.clock_offset): this process's stamps are %+.1f s off", offset)
+            set_clock_offset(offset)
         auth = read_credentials(args.auth) if args.auth else None
         tls = None
         if args.tls:

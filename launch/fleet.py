@@ -170,7 +170,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     security = (make_security(run_dir, run_id, [r.id for r in scenario.robots], endpoint, tls=client_tls,
                               router_tls=certificates.router_config() if certificates else None, placement=placement,
                               hosts=list(placement), host_passwords={h: k.zenoh_password for h, k in host_keys.items()},
-                              zid=secrets.token_hex(8) if placement else None) if secure else None)
+                              zid=_zenoh_id() if placement else None) if secure else None)
     router_config = security.router_config if security else None
     if certificates and not security:
         router_config = run_dir / "router.json5"
@@ -266,6 +266,11 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         return 130 if stopped == "SIGINT" else 143
     ok = outcome == "done" and not failures and summary is not None and summary["complete"]
     return 0 if ok else 1
+
+
+def _zenoh_id() -> str:
+    """A random Zenoh id for the launcher's router (hex, 16 digits; Zenoh refuses a leading 0)."""
+    return f"{secrets.randbelow(15) + 1:x}{secrets.token_hex(8)[1:]}"
 
 
 def _open_host(host, key, session, run_id, log, *, listen, scenario_path, overrides, security, pieces, tls_dir) -> RemoteHost:
