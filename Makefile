@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench-solver bench-fleet bench-fleet-quick profile-fleet soak venv clean
+.PHONY: demo demo-hosts test bench-solver bench-fleet bench-fleet-quick profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,16 @@ $(CHROMIUM_STAMP): $(STAMP)
 	  echo "chromium not installed: the web-viewer screenshot test will skip"
 	touch $(CHROMIUM_STAMP)
 
+# iproute2's `ip`, for the tests on simulated hosts (network namespaces): installed where root
+# and apt-get are there; elsewhere those tests say why they skip.
+IPROUTE_STAMP := $(VENV)/.iproute2
+$(IPROUTE_STAMP): $(STAMP)
+	@command -v ip >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	  { DEBIAN_FRONTEND=noninteractive apt-get install -y -q iproute2 >/dev/null 2>&1 || \
+	    { apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -q iproute2 >/dev/null 2>&1; }; }; } || \
+	  echo "iproute2 not installed: the tests on simulated hosts will skip"
+	touch $(IPROUTE_STAMP)
+
 # The paper's chain as separate processes over Zenoh, its recording checked, and its commands
 # compared bit for bit with the single-process reference run.
 demo: $(STAMP)
@@ -34,7 +44,15 @@ demo: $(STAMP)
 	$(VENV)/bin/fleet figures runs/demo
 	@echo "open the recording with: $(VENV)/bin/rerun runs/demo/run.rrd"
 
-test: $(STAMP) $(CHROMIUM_STAMP)
+# The same chain over three simulated hosts (network namespaces A, B, C; needs root and
+# iproute2): where each robot ran, the cross-host latency, and the bit-for-bit comparison.
+demo-hosts: $(STAMP) $(IPROUTE_STAMP)
+	$(PY) -m launch.simhosts --run-dir runs/demo-hosts
+	$(VENV)/bin/fleet run launch/scenarios/paper-c-chain5.toml --in-process --quiet --summary runs/demo-hosts/reference.json > /dev/null
+	$(VENV)/bin/fleet compare runs/demo-hosts/summary.json runs/demo-hosts/reference.json
+	$(PY) -m launch.simhosts --run-dir runs/demo-hosts-realtime --mode realtime
+
+test: $(STAMP) $(CHROMIUM_STAMP) $(IPROUTE_STAMP)
 	$(PY) -m pytest -q
 
 bench-solver: $(STAMP)

@@ -198,15 +198,20 @@ class Agent:
                 found.add(parsed[2])
         return found
 
-    def claim(self):
-        """Declare this process robot j's only live instance (its liveliness token), or raise
-        DuplicateRobot before anything is sent."""
+    def check_alone(self) -> None:
+        """Raise DuplicateRobot if another instance of robot j stays live for CLAIM_WAIT."""
         deadline = time.monotonic() + self.CLAIM_WAIT
         while live := self._live_instances():
             if time.monotonic() > deadline:
                 raise DuplicateRobot(f"robot {self.robot_id} is running already (instance {', '.join(sorted(live))}): "
                                      "refusing to be a second one")
             time.sleep(0.1)
+
+    def claim(self):
+        """Declare this process robot j's only live instance (its liveliness token), or raise
+        DuplicateRobot. Called after check_alone() and after the subscriptions are declared (the
+        world publishes step 0 once every token is up: a subscription declared later could miss
+        it); nothing has been sent by then."""
         own = instance_id()
         token = self.session.liveliness().declare_token(self.keys.alive("robot", self.robot_id, own))
         earlier = sorted(i for i in self._live_instances() if i != own and i < own)
@@ -216,8 +221,9 @@ class Agent:
         return token
 
     def run(self) -> str:
-        token = self.claim()
+        self.check_alone()
         self._declare()
+        token = self.claim()
         try:
             return self._loop()
         finally:

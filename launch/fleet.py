@@ -148,6 +148,8 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
               tls: bool = False, listen: str | None = None, key_dir: Path | None = None) -> int:
     """`listen` (tcp/ADDR:PORT or tls/...): the endpoint other hosts reach this host's router at,
     needed when the scenario places pieces on other hosts; `key_dir`: their host keys."""
+    placement = {host: list(pieces) for host, pieces in scenario.placement}
+    host_keys = load_keys(key_dir or default_key_dir(), list(placement)) if placement else {}  # (before anything is made)
     log = process_logger("launcher")
     install_stop_handlers(deadline=6.0)  # SIGINT and SIGTERM raise Stop: the fleet is torn down in order
     run_id = _run_id(scenario)
@@ -156,8 +158,6 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     record = record if record is not None else run_dir / "run.rrd"
     summary_path = summary_path if summary_path is not None else run_dir / "summary.json"
     keys = Keys(run_id)
-    placement = {host: list(pieces) for host, pieces in scenario.placement}
-    host_keys = load_keys(key_dir or default_key_dir(), list(placement)) if placement else {}
     port = free_port()
     endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
     common = [scenario_path, "--connect", endpoint, "--run", run_id, *[a for o in overrides for a in ("--set", o)]]
@@ -261,7 +261,9 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
         print(format_summary(summary))
         if placement:
             print(_format_hosts(summary["hosts"]))
-        print(f"summary: {summary_path}\nrecording: {record if scenario.host_of('recorder') is None else 'on host ' + scenario.host_of('recorder')}")
+        recorder_host = scenario.host_of("recorder")
+        where = record if recorder_host is None else f"on host {recorder_host}, {hosts[recorder_host].directory}/run.rrd"
+        print(f"summary: {summary_path}\nrecording: {where}")
     if stopped:
         return 130 if stopped == "SIGINT" else 143
     ok = outcome == "done" and not failures and summary is not None and summary["complete"]
@@ -278,8 +280,8 @@ def _open_host(host, key, session, run_id, log, *, listen, scenario_path, overri
     remote = RemoteHost(host, key, session, run_id, log)
     remote.wait_connected(listen)
     config, files = host_files(scenario_path, security, run_id, host, pieces, listen, tls_dir=tls_dir, world_here="world" in pieces)
-    remote.request("open", timeout=60.0, files=files, router=config, tls=tls_dir is not None, overrides=list(overrides),
-                   spawn=any(p != "recorder" for p in pieces))
+    remote.directory = remote.request("open", timeout=60.0, files=files, router=config, tls=tls_dir is not None,
+                                      overrides=list(overrides), spawn=any(p != "recorder" for p in pieces))["directory"]
     remote.round_trip = remote.round_trip_ms()
     return remote
 
@@ -456,8 +458,10 @@ class Watch:
                 print(f"\n{what}; log: {child.log_path}", file=sys.stderr)
             if child is world or child.name in ("router", "spawner"):
                 # the agents notice by themselves (the world's token vanishes; the spawner's
-                # children die with it): let them exit first
-                self.supervisor.wait([c for c in self.supervisor.children if c.name.startswith("agent-")], timeout=1.5)
+                # children die with it): let them exit first, unless they wait for the world to
+                # come back (supervision.rejoin_within, real time): then the teardown stops them
+                waits = self.mode == "lockstep" or self.scenario.supervision.rejoin_within <= 0.25
+                self.supervisor.wait([c for c in self.supervisor.children if c.name.startswith("agent-")], timeout=1.5 if waits else 0.0)
                 return f"failed: {what}"
             if code in STOP_EXIT_CODES and not child.stop_requested:
                 return f"stopped: {what}"

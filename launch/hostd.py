@@ -177,6 +177,7 @@ class HostDaemon:
                 pass
             elif op == "open":
                 reply["endpoint"] = self._open(run_id, message)
+                reply["directory"] = str(self.run.directory)
             elif self.run is None or self.run.run_id != run_id:
                 raise RuntimeError(f"host {self.name} has no run {run_id} open")
             elif op == "start":

@@ -20,6 +20,7 @@ import shutil
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 SUBNET = "10.77.0"
 
@@ -131,3 +132,51 @@ class SimulatedHosts:
         """Namespaces of this prefix that still exist (none, after exit)."""
         out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
         return [line.split()[0] for line in out.splitlines() if line.startswith(self.prefix + "-")]
+
+
+def demo(run_dir: Path, mode: str = "lockstep") -> int:
+    """`make demo-hosts`: paper-c-chain5 over hosts A (launcher, world, recorder, robots 1-2),
+    B (robot 3) and C (robots 4-5), each in its own namespace, as a user would run it: host keys,
+    a `fleet host` daemon on B and C, `fleet run --place ... --listen ...` on A."""
+    import sys
+
+    why = available()
+    if why is not None:
+        print(f"demo-hosts: {why}", file=sys.stderr)
+        return 2
+    fleet = [sys.executable, "-m", "launch.cli"]
+    run_dir = run_dir.resolve()
+    shutil.rmtree(run_dir, ignore_errors=True)
+    keys = run_dir.parent / f"{run_dir.name}-keys"
+    subprocess.run([*fleet, "keys", "B", "C", "--dir", str(keys)], check=True)
+    with SimulatedHosts(["A", "B", "C"]) as net:
+        listen = f"tcp/{net.address('A')}:7447"
+        daemons = []
+        for host in ("B", "C"):
+            log = open(run_dir.parent / f"{run_dir.name}-daemon-{host}.log", "w")
+            daemons.append(net.popen(host, [*fleet, "host", "--name", host, "--key", str(keys / f"{host}.host"), "--connect", listen,
+                                            "--work", str(run_dir.parent / f"{run_dir.name}-work-{host}")], stdout=log, stderr=subprocess.STDOUT))
+        print(f"hosts: A {net.address('A')} (launcher, world, recorder), B {net.address('B')}, C {net.address('C')}; "
+              f"`fleet host` daemons on B and C joined to {listen}", flush=True)
+        launcher = net.popen("A", [*fleet, "run", "paper-c-chain5", "--mode", mode, "--run-dir", str(run_dir), "--quiet",
+                                   "--place", "B=3", "--place", "C=4,5", "--listen", listen, "--keys", str(keys)])
+        code = launcher.wait()
+        for daemon in daemons:
+            daemon.send_signal(signal.SIGTERM)
+        for daemon in daemons:
+            daemon.wait(timeout=20)
+    if net.left_running or net.remaining():
+        print(f"demo-hosts: left behind: {net.left_running} {net.remaining()}", file=sys.stderr)
+        return 1
+    return code
+
+
+if __name__ == "__main__":
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(description="paper-c-chain5 over three simulated hosts (network namespaces; root)")
+    parser.add_argument("--run-dir", type=Path, default=Path("runs/demo-hosts"))
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    arguments = parser.parse_args()
+    sys.exit(demo(arguments.run_dir, arguments.mode))

@@ -5,6 +5,7 @@ checks that nothing was left running in any namespace and that every namespace i
 from __future__ import annotations
 
 import json
+import stat
 import subprocess
 import sys
 import time
@@ -13,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from conftest import reference_run, scenario_path
+from fleet_helpers import verify_recording
 from host_helpers import FLEET, ROOT, HostedFleet, need_namespaces
 
 pytestmark = pytest.mark.fleet
@@ -26,21 +28,28 @@ def namespaces():
     need_namespaces()
 
 
-@pytest.mark.parametrize("transport", ["tcp", "tls"])
-def test_the_chain_over_three_hosts_in_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, transport):
-    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, tls=transport == "tls") as fleet:
+@pytest.mark.parametrize("transport, placement", [("tcp", CHAIN_PLACEMENT), ("tls", CHAIN_PLACEMENT),
+                                                  ("tcp", {"B": "world,recorder,3", "C": "4,5"})],
+                         ids=["tcp", "tls", "world-and-recorder-on-B"])
+def test_the_chain_over_three_hosts_in_lockstep_is_bit_identical_to_the_in_process_run(tmp_path, transport, placement):
+    with HostedFleet(tmp_path, CHAIN, placement, tls=transport == "tls") as fleet:
         rc = fleet.finish()
     fleet.assert_clean()
     assert rc == 0, fleet.err[-3000:]
-    assert "B: robot 3" in fleet.err and "C: robot 4, robot 5" in fleet.err  # where each piece ran
+    on_b = "world, recorder, robot 3" if "world" in placement["B"] else "robot 3"
+    assert f"B: {on_b}" in fleet.err and "C: robot 4, robot 5" in fleet.err  # where each piece ran
     summary = fleet.summary
     _, _, reference = reference_run("paper-c-chain5")
     for rid, robot in reference["robots"].items():
         assert summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid
         assert summary["robots"][rid]["final_pose"] == robot["final_pose"], rid
     assert summary["processes"]["agent-3"]["host"] == "B" and summary["processes"]["agent-5"]["host"] == "C"
-    assert summary["hosts"]["B"]["pieces"] == ["3"] and summary["hosts"]["B"]["unreachable_s"] == []
+    assert summary["hosts"]["B"]["pieces"] == placement["B"].split(",") and summary["hosts"]["B"]["unreachable_s"] == []
     assert "done" in (fleet.run_dir / "agent-4.log").read_text()  # the remote log came back
+    if "recorder" in placement["B"]:
+        recording = next(fleet.work("B").glob("*/run.rrd"))
+        assert f"recording: on host B, {recording}" in fleet.out
+        assert verify_recording(recording).returncode == 0
     assert not list(fleet.work("B").glob("*/security")), "host B's credentials were not deleted"
 
 
@@ -163,6 +172,9 @@ def test_stolen_credentials_put_nothing_on_another_robots_keys_and_a_duplicate_r
         info = fleet.run_info()
         run = info["run"]
         stolen = next(fleet.work("B").glob("*/security/robot-3.json"))  # robot 3's credentials, taken from host B
+        assert stat.S_IMODE(stolen.stat().st_mode) == 0o600 and stat.S_IMODE(stolen.parent.stat().st_mode) == 0o700
+        assert sorted(p.name for p in stolen.parent.glob("*.json")) == ["robot-3.json"]  # B got its own pieces' only
+        assert sorted(p.name for p in next(fleet.work("C").glob("*/security")).glob("*.json")) == ["robot-4.json", "robot-5.json"]
         observer = fleet.run_dir / "security" / "observer.json"
         tap_out = tmp_path / "tap.json"
         tap = fleet.net.popen("A", [*PROBE, "tap", info["router"], str(observer), run, "14", str(tap_out)], cwd=ROOT)

@@ -89,6 +89,13 @@ BAD = {
     "unknown key family": (lambda r: r.update(faults={"links": {"plans": {"drop": 0.1}}}), "faults.links.plans"),
     "unknown restart policy": (lambda r: r.update(supervision={"restart": "always"}), "supervision.restart"),
     "script outside U": (lambda r: _robot(r, "1").update(script=[[60.0, 0.0, 5.0]]), "robots.1.script[0]"),
+    "rejoin_within < 0": (lambda r: r.update(supervision={"rejoin_within": -1.0}), "supervision.rejoin_within"),
+    "clock offset of no piece": (lambda r: r.update(faults={"clock_offset": {"9": 1.0}}), "faults.clock_offset.9"),
+    "clock offset not a number": (lambda r: r.update(faults={"clock_offset": {"3": "late"}}), "faults.clock_offset.3"),
+    "placement of an unknown robot": (lambda r: r.update(placement={"B": ["3", "9"]}), "placement.B"),
+    "a robot placed twice": (lambda r: r.update(placement={"B": ["3"], "C": ["3"]}), "placement.C"),
+    "placement not a list": (lambda r: r.update(placement={"B": "3"}), "placement.B"),
+    "host name not a key chunk": (lambda r: r.update(placement={"B/x": ["3"]}), "placement.B/x"),
 }
 
 

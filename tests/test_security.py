@@ -134,3 +134,31 @@ def test_tls_listener_refuses_a_client_without_a_valid_certificate(tmp_path):
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
     assert stat.S_IMODE(os.stat(tmp_path / "tls" / "client.key").st_mode) == 0o600
+
+
+def test_a_second_robot_3_with_robot_3s_credentials_is_refused_and_sends_nothing(tmp_path):
+    import subprocess
+    import sys
+
+    import msgpack
+
+    from conftest import scenario_path
+
+    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--set", "scenario.duration=12.0") as fleet:
+        fleet.wait_step(5)
+        keys, endpoint = Keys(fleet.info["run"]), fleet.info["router"]
+        steps: list[int] = []
+        with session_as(tmp_path, "observer", endpoint) as watcher:
+            watcher.declare_subscriber(keys.decision("3"), lambda s: steps.append(msgpack.unpackb(s.payload.to_bytes())["k"]))
+            second = subprocess.run([sys.executable, "-m", "launch.cli", "agent", str(scenario_path("paper-c-chain5")), "--connect",
+                                     endpoint, "--run", fleet.info["run"], "--robot", "3", "--mode", "realtime", "--auth",
+                                     str(tmp_path / "security" / "robot-3.json")], capture_output=True, text=True, timeout=60)
+            rc, err = fleet.finish()
+            seen = list(steps)
+    assert rc == 0, err[-2000:]
+    assert second.returncode == 2, second.stderr[-2000:]
+    lines = second.stderr.strip().splitlines()
+    assert lines[-1].startswith("fleet agent: robot 3 is running already (instance ") and f"-{fleet.pid('agent-3')}-" in lines[-1], lines
+    assert len(seen) > 20 and len(seen) == len(set(seen)), "a step of robot 3 was decided twice"  # one decision per step
+    assert "3" not in fleet.summary["lost_robots"]
+    assert "second instance" not in (tmp_path / "world.log").read_text()
