@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from conftest import reference_run, scenario_path
-from fleet_helpers import verify_recording
+from fleet_helpers import read_recording, verify_recording
 from host_helpers import FLEET, ROOT, HostedFleet, need_namespaces
 
 pytestmark = pytest.mark.fleet
@@ -135,6 +135,16 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
         error = summary["robots"][rid]["final_error"]
         assert abs(error["l"]) < 0.5 and abs(error["eta"]) < 0.05, (rid, error)
     assert summary["robots"]["2"]["missing_telemetry"] == 0  # host A's robots never noticed
+    events = _events(fleet.run_dir / "run.rrd")
+    assert any(e.startswith("robot 3 lost: its liveliness token vanished") for e in events), events
+    assert any(e.startswith("robot 3 back (instance B-") for e in events), events
+
+
+def _events(path: Path) -> list[str]:
+    from launch.supervisor import free_port
+
+    frame = read_recording(path, free_port())
+    return [text for row in frame["/events:TextLog:text"].dropna() for text in row]
 
 
 def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_reported_as_not_rejoining(tmp_path):
@@ -158,6 +168,8 @@ def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_re
     assert abs(error["l"]) < 0.5 and abs(error["eta"]) < 0.05, error  # host A's follower kept formation ...
     assert summary["robots"]["2"]["missing_telemetry"] == 0  # ... and never missed a step
     assert summary["complete"]  # every pose and command of the run came in
+    events = _events(fleet.run_dir / "run.rrd")
+    assert any(e.startswith("robot 3 lost") for e in events) and not any(e.startswith("robot 3 back") for e in events), events
 
 
 def _probe(fleet: HostedFleet, host: str, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:

@@ -10,6 +10,7 @@ is). The recorder reads the bus in batches every TICK, off the fleet's critical 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -48,6 +49,11 @@ class Recorder:
         self.finished: str | None = None
         self.rows = {"poses": len(self.ids), **{rid: scenario.plan_length(rid) for rid in self.ids}}
         self.recording: Recording | None = None
+        self.newest = 0  # the newest step whose poses came in
+        self._tokens: list[tuple[bool, str]] = []  # robots' liveliness changes, stashed by Zenoh's thread
+        self._tokens_lock = threading.Lock()
+        self._instances: dict[str, set[str]] = {}
+        self._lost: set[str] = set()
 
     # ------------------------------------------------------------ intake
     def _handle(self, key: str, payload: bytes) -> None:
@@ -67,6 +73,7 @@ class Recorder:
         elif family == "poses":
             if message.k - 1 > self.logged and message.cmd_latency_ms:
                 self.steps.setdefault(message.k - 1, Step()).latency_ms = message.cmd_latency_ms
+            self.newest = max(self.newest, message.k)
             if message.k > self.logged:
                 step = self.steps.setdefault(message.k, Step())
                 step.poses, step.stamp_ns = message.poses, message.stamp_ns
@@ -96,6 +103,7 @@ class Recorder:
         self.recording.event(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots", t=0.0)
         for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
             self.tap.subscribe(self.session, key)
+        watcher = self.session.liveliness().declare_subscriber(self.keys.alive_role("robot"), self._stash_token, history=True)
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
         settle_memory()
         try:
@@ -110,9 +118,41 @@ class Recorder:
                 self.close()  # the file first: it is what a stop must not lose
             finally:
                 token.undeclare()
+                watcher.undeclare()
+
+    def _stash_token(self, sample) -> None:
+        import zenoh
+
+        with self._tokens_lock:
+            self._tokens.append((sample.kind == zenoh.SampleKind.PUT, str(sample.key_expr)))
+
+    def _liveliness(self) -> None:
+        """A robot whose last token vanished during the run is lost, one whose token comes back
+        after that is back: events at the newest step (what the world concludes from the same
+        tokens, as the recording sees it)."""
+        with self._tokens_lock:
+            changes, self._tokens = self._tokens, []
+        for appeared, key in changes:
+            parsed = self.keys.parse_alive(key)
+            if parsed is None or parsed[1] not in self.ids:
+                continue
+            _, rid, instance = parsed
+            live = self._instances.setdefault(rid, set())
+            t = self.newest * self.scenario.dt
+            if appeared:
+                live.add(instance)
+                if rid in self._lost:
+                    self._lost.discard(rid)
+                    self.recording.event(f"robot {rid} back (instance {instance})", "INFO", t)
+            else:
+                live.discard(instance)
+                if not live and self.finished is None and self.newest < self.scenario.steps:
+                    self._lost.add(rid)
+                    self.recording.event(f"robot {rid} lost: its liveliness token vanished (process or host gone, or cut off)", "ERROR", t)
 
     def _take(self, go_on) -> None:
         """Handle what the tap holds, while go_on()."""
+        self._liveliness()
         for key, payload, _ in self.tap.drain():
             self._handle(key, payload)
             if not go_on():
