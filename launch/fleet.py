@@ -344,7 +344,9 @@ def _teardown(supervisor: Supervisor, *, router: bool = True) -> None:
     if router:
         # a router takes ~0.27 s to close even when idle (measured): 1.2 s lets its own 1 s
         # watchdog act before the SIGKILL would count it as failed
-        supervisor.stop([c for c in children if c.name == "router"], grace=1.2)
+        # (over several hosts 2 s: its watchdogs, not our SIGKILL, end a close that hangs, and
+        # its log then says where)
+        supervisor.stop([c for c in children if c.name == "router"], grace=2.0 if supervisor.hosts else 1.2)
 
 
 def _summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: "Watch", *, mode, run_id, outcome) -> dict:

@@ -15,8 +15,10 @@ keys in protocol/keys.py HostKeys):
            credentials are deleted, the logs stay
     ping   answered at once (the launcher measures the channel's round trip)
 
-and reports each piece's exit (code, CPU, peak memory and its log's tail). It declares a
-liveliness token; when the launcher's token is gone for LAUNCHER_GRACE seconds (the launcher
+and reports each piece's exit (code, CPU, peak memory and its log's tail). Once a run is open
+the channel moves from the daemon's own session to one through the host's router (the host
+then has a single link to the launcher's router: `_through_host_router` says why), and back
+when the run is closed. It declares a liveliness token; when the launcher's token is gone for LAUNCHER_GRACE seconds (the launcher
 died, or the network stays cut) it closes the run by itself. A request that does not open
 (wrong key, tampered, replayed) is counted and dropped.
 """
@@ -82,6 +84,7 @@ class HostDaemon:
         self.rejected = 0
         self._seq_out = 0
         self._last_seq: dict[str, int] = {}
+        self._handled: dict[str, set[int]] = {}
         self._launchers: set[str] = set()
         self._events: list = []
         self._lock = threading.Lock()
@@ -119,31 +122,76 @@ class HostDaemon:
                     print(f"host {self.name}: waiting for a launcher's router at {self.connect}", flush=True)
                     said = True
 
+    def _attach(self, session: zenoh.Session) -> list:
+        """The channel on `session`: requests and the launcher's tokens in, reports out, this
+        daemon's token (returned: the declarations to hold; dropped, they would be undeclared)."""
+        self._token_key = self.keys.alive(instance_id())
+        held = [session.declare_subscriber(self.keys.request, self._stash),
+                session.liveliness().declare_subscriber(HostKeys.LAUNCHER_ANY, self._stash_token, history=True),
+                session.liveliness().declare_token(self._token_key)]
+        self.pub = session.declare_publisher(self.keys.report)
+        return held
+
+    def _through_host_router(self) -> None:
+        """During a run the channel goes through this host's router, so that the host has one
+        link to the launcher's router: with a second one (this daemon's own session), a cut
+        network stalled the launcher's router's forwarding to everyone until the link came back
+        (in about one cut of three; Zenoh 1.10, measured in network namespaces)."""
+        auth = (self.key.zenoh_user, self.key.zenoh_password)
+        config = zenoh_config(mode="client", connect=[self.run.endpoint], auth=auth,
+                              tls=self._tls() if self.run.endpoint.startswith("tls/") else None)
+        local = zenoh.open(config)
+        deadline = time.monotonic() + 10.0
+        while not any(reply.ok is not None for reply in local.liveliness().get(HostKeys.LAUNCHER_ANY, timeout=0.5)):
+            if time.monotonic() > deadline:  # the host's router has not reached the launcher's: stay on our own session
+                self.log.warning("the launcher is not visible through this host's router; the channel stays direct")
+                local.close()
+                self._stay_direct = True
+                return
+            time.sleep(0.05)
+        held = self._attach(local)
+        deadline = time.monotonic() + 5.0  # the new token seen on the launcher's router before the old one goes
+        while (not any(r.ok is not None for r in self._direct.liveliness().get(self._token_key, timeout=0.5))
+               and time.monotonic() < deadline):
+            time.sleep(0.02)
+        for declaration in self._held:
+            declaration.undeclare()
+        self._direct.close()
+        self._direct, self._local, self._held = None, local, held
+
     def serve(self) -> None:
-        session = self._open_session()
-        with session:
-            self._held = [session.declare_subscriber(self.keys.request, self._stash),  # (dropped, they would be undeclared)
-                          session.liveliness().declare_subscriber(HostKeys.LAUNCHER_ANY, self._stash_token, history=True),
-                          session.liveliness().declare_token(self.keys.alive(instance_id()))]
-            self.pub = session.declare_publisher(self.keys.report)
-            self.log.info("host %s joined %s", self.name, self.connect)
-            print(f"host {self.name}: joined {self.connect}", flush=True)
-            try:
-                while True:
-                    self._wake.wait(0.05)  # a request or a token wakes it; exits are looked for every 50 ms
-                    self._wake.clear()
-                    with self._lock:
-                        events, self._events = self._events, []
-                    for kind, value in events:
-                        if kind == "request":
-                            self._request(value)
-                        else:
-                            appeared, instance = value
-                            (self._launchers.add if appeared else self._launchers.discard)(instance)
-                    self._watch()
-            finally:
-                if self.run is not None:
-                    self._close("the daemon stops")
+        self._direct, self._local, self._stay_direct = self._open_session(), None, False
+        self._held = self._attach(self._direct)
+        self.log.info("host %s joined %s", self.name, self.connect)
+        print(f"host {self.name}: joined {self.connect}", flush=True)
+        try:
+            while True:
+                self._wake.wait(0.05)  # a request or a token wakes it; exits are looked for every 50 ms
+                self._wake.clear()
+                with self._lock:
+                    events, self._events = self._events, []
+                for kind, value in events:
+                    if kind == "request":
+                        self._request(value)
+                    else:
+                        appeared, instance = value
+                        (self._launchers.add if appeared else self._launchers.discard)(instance)
+                self._watch()
+                if self.run is not None and self._direct is not None and not self._stay_direct:
+                    self._through_host_router()
+                elif self.run is None:
+                    self._stay_direct = False
+                if self.run is None and self._direct is None:  # the run is closed, and its router with it
+                    self._local.close()
+                    self._local, self._launchers = None, set()
+                    self._direct = self._open_session()
+                    self._held = self._attach(self._direct)
+        finally:
+            if self.run is not None:
+                self._close("the daemon stops")
+            for session in (self._local, self._direct):
+                if session is not None:
+                    session.close()
 
     def _stash(self, sample: zenoh.Sample) -> None:
         with self._lock:
@@ -164,6 +212,8 @@ class HostDaemon:
         try:
             message = self.key.open(TO_HOST, payload)
             run_id, seq, op = message["run"], message["seq"], message["op"]
+            if seq in self._handled.get(run_id, ()):
+                return  # a copy (while the channel moves to the host's router, both sessions hear it)
             if not isinstance(seq, int) or seq <= self._last_seq.get(run_id, 0):
                 raise SealError(f"request {seq!r} of run {run_id!r} replayed or out of order")
         except (SealError, KeyError, TypeError) as error:
@@ -171,6 +221,10 @@ class HostDaemon:
             self.log.warning("rejected a request (%d so far): %s", self.rejected, error)
             return
         self._last_seq[run_id] = seq
+        handled = self._handled.setdefault(run_id, set())
+        handled.add(seq)
+        if len(handled) > 64:
+            handled.discard(min(handled))
         reply = {"run": run_id, "re": seq}
         try:
             if op == "ping":
@@ -186,7 +240,8 @@ class HostDaemon:
             elif op == "stop":
                 self._stop([c for c in self.run.supervisor.children if c.pid in set(message["pids"])], message["grace"])
             elif op == "close":
-                self._close("the launcher closed the run")
+                self._close("the launcher closed the run", reply=reply)
+                return
             else:
                 raise RuntimeError(f"unknown request {op!r}")
         except Exception as error:  # noqa: BLE001 (any failure goes back to the launcher, named)
@@ -230,13 +285,17 @@ class HostDaemon:
         self.run.supervisor.stop(children, grace=grace)
         self._report_exits()
 
-    def _close(self, why: str) -> None:
+    def _close(self, why: str, reply: dict | None = None) -> None:
+        """Stop the run's pieces, report their exits (and answer `reply`) while the channel,
+        which goes through the host's router, is still there; then stop the router."""
         run = self.run
         children = run.supervisor.children
         pieces = [c for c in children if c.name not in ("router", "spawner", "recorder")]
         run.supervisor.stop(pieces, grace=1.5)
         run.supervisor.stop([c for c in children if c.name in ("recorder", "spawner")], grace=1.5)
         self._report_exits()
+        if reply is not None:
+            self._say(reply)
         run.supervisor.stop([c for c in children if c.name == "router"], grace=1.2)
         shutil.rmtree(run.directory / "security", ignore_errors=True)
         self.log.info("run %s closed: %s", run.run_id, why)

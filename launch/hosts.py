@@ -36,6 +36,7 @@ class RemoteHost:
         self._replies: dict[int, dict] = {}
         self._seq = 0
         self._last_in = 0
+        self._closing = False
         self._live: set[str] = set()
         self._events: list = []
         self._lock = threading.Lock()
@@ -61,6 +62,8 @@ class RemoteHost:
         with self._lock:
             events, self._events = self._events, []
         for kind, value in events:
+            if kind == "token" and self._closing:
+                continue  # the daemon moves its channel back to its own session: not an outage
             if kind == "token":
                 appeared, instance = value
                 was = self.reachable
@@ -137,6 +140,7 @@ class RemoteHost:
                 self.log.warning("%s", error)
 
     def close(self) -> None:
+        self._closing = True
         if self.reachable:
             try:
                 self.request("close", timeout=15.0)

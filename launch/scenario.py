@@ -551,6 +551,9 @@ def apply_override(raw: dict, path: list[str], value: Any) -> None:
 
 def dumps(raw: dict) -> str:
     """Raw scenario tables back to TOML (numbers, strings, lists and tables of them)."""
+    def key(k):
+        return k if NAME.match(str(k)) else json.dumps(str(k))
+
     def value(v):
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -559,24 +562,25 @@ def dumps(raw: dict) -> str:
         if isinstance(v, list):
             return "[" + ", ".join(value(x) for x in v) + "]"
         if isinstance(v, dict):
-            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
+            return "{" + ", ".join(f"{key(k)} = {value(x)}" for k, x in v.items()) + "}"
         return repr(v)
 
     lines = []
-    for section in ("scenario", "defaults", "faults", "supervision"):
+    sections = ("scenario", "defaults", "faults", "supervision", "placement")
+    for section in sections:
         table = raw.get(section)
         if not isinstance(table, dict):
             continue
         plain = {k: v for k, v in table.items() if not isinstance(v, dict)}
-        lines += [f"[{section}]", *(f"{k} = {value(v)}" for k, v in plain.items()), ""]
+        lines += [f"[{section}]", *(f"{key(k)} = {value(v)}" for k, v in plain.items()), ""]
         for name, sub in table.items():
             if isinstance(sub, dict):
-                lines += [f"[{section}.{name}]", *(f"{k} = {value(v)}" for k, v in sub.items()), ""]
+                lines += [f"[{section}.{key(name)}]", *(f"{key(k)} = {value(v)}" for k, v in sub.items()), ""]
     for robot in raw.get("robots", []):
-        lines += ["[[robots]]", *(f"{k} = {value(v)}" for k, v in robot.items()), ""]
-    for key, v in raw.items():  # anything else (invalid, but kept so validation can name it)
-        if key not in ("scenario", "defaults", "faults", "supervision", "robots"):
-            lines.insert(0, f"{key} = {value(v)}")
+        lines += ["[[robots]]", *(f"{key(k)} = {value(v)}" for k, v in robot.items()), ""]
+    for name, v in raw.items():  # anything else (invalid, but kept so validation can name it)
+        if name not in (*sections, "robots"):
+            lines.insert(0, f"{key(name)} = {value(v)}")
     return "\n".join(lines) + "\n"
 
 

@@ -42,6 +42,7 @@ class Security:
     observer_config: Path
     passwords: dict[str, str]  # user -> password (what the hosts' routers get of it: host_router)
     zid: str | None = None  # the launcher's router's Zenoh id, over several hosts
+    host_passwords: dict | None = None  # host -> its daemon's Zenoh password (from its key)
 
     def for_robot(self, robot_id: str) -> Path:
         return self.credentials[f"robot-{robot_id}"]
@@ -104,7 +105,8 @@ def access_control(run: str, users: dict[str, list[str]], *, hosts: list[str] = 
         rules += [rule("launcher-control-in", ["ingress"], ["put", "liveliness_token", "declare_subscriber",
                                                              "declare_liveliness_subscriber", "liveliness_query"], [control]),
                   rule("launcher-control-out", ["egress"], _EVERY_MESSAGE + ["liveliness_token"], [control])]
-        policies.append({"id": "launcher-control", "rules": ["launcher-control-in", "launcher-control-out"], "subjects": ["launcher"]})
+        if "launcher" in users:
+            policies.append({"id": "launcher-control", "rules": ["launcher-control-in", "launcher-control-out"], "subjects": ["launcher"]})
         for host in hosts:
             own = f"{HOST_CONTROL}/{host}"
             rules += [rule(f"host-{host}-in", ["ingress"], ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
@@ -113,11 +115,15 @@ def access_control(run: str, users: dict[str, list[str]], *, hosts: list[str] = 
                       rule(f"host-{host}-token", ["ingress"], ["liveliness_token"], [f"{own}/alive/**"]),
                       rule(f"host-{host}-out", ["egress"], ["put", "declare_subscriber", "liveliness_token", "reply"],
                            [f"{own}/**", f"{HOST_CONTROL}/launcher/**"])]
-            policies.append({"id": f"host-{host}", "subjects": [f"host-{host}"],
+            # during a run the daemon's channel goes through its host's router (launch/hostd.py), so
+            # router-<H> has host-<H>'s rights on the launcher's router
+            relay = [f"router-{host}"] if f"router-{host}" in users else []
+            policies.append({"id": f"host-{host}", "subjects": [f"host-{host}", *relay],
                              "rules": [f"host-{host}-in", f"host-{host}-report", f"host-{host}-token", f"host-{host}-out"]})
             subjects.append({"id": f"host-{host}", "usernames": [f"host-{host}"]})
     if uplink_zid is not None:
-        rules.append(rule("uplink", ["ingress", "egress"], _EVERY_MESSAGE + ["liveliness_token"], everything))
+        control = [f"{HOST_CONTROL}/{h}/**" for h in hosts] + ([f"{HOST_CONTROL}/launcher/**"] if hosts else [])
+        rules.append(rule("uplink", ["ingress", "egress"], _EVERY_MESSAGE + ["liveliness_token"], everything + control))
         subjects.append({"id": "uplink", "zids": [uplink_zid]})
         policies.append({"id": "uplink", "rules": ["uplink"], "subjects": ["uplink"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
@@ -176,7 +182,7 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str, 
     if tls is not None:
         observer["transport"]["link"] = {"tls": tls}
     observer_config = _private(run_dir / "observer.json5", json.dumps(observer, indent=1) + "\n")
-    return Security(directory, router_config, credentials, observer_config, passwords, zid)
+    return Security(directory, router_config, credentials, observer_config, passwords, zid, dict(host_passwords or {}))
 
 
 def _piece(user: str) -> str:
@@ -191,7 +197,8 @@ def host_router(security: Security, run: str, host: str, pieces: list[str], upli
     trusts that link (by the launcher's router's Zenoh id) and applies the same per-piece
     rules to its own clients. `stamps`: H runs the world, so H's router stamps arrivals."""
     users = {("robot-" + p if p not in ("world", "recorder") else p): [p] for p in pieces}
-    files = {"passwords.txt": "".join(f"{u}:{security.passwords[u]}\n" for u in users)}
+    files = {"passwords.txt": "".join(f"{u}:{security.passwords[u]}\n" for u in users)
+             + f"host-{host}:{security.host_passwords[host]}\n"}  # its daemon's channel, during the run
     files.update({f"{u}.json": json.dumps({"user": u, "password": security.passwords[u]}) + "\n" for u in users})
     config = {
         "mode": "router",
@@ -201,7 +208,7 @@ def host_router(security: Security, run: str, host: str, pieces: list[str], upli
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": f"router-{host}", "password": security.passwords[f"router-{host}"],
                                           "dictionary_file": "{dir}/passwords.txt"}}, **link_settings()},
-        "access_control": access_control(run, users, uplink_zid=security.zid),
+        "access_control": access_control(run, users, hosts=[host], uplink_zid=security.zid),
     }
     if tls is not None:
         config["transport"]["link"]["tls"] = tls

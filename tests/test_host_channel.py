@@ -68,10 +68,11 @@ def test_the_daemon_counts_and_drops_bad_requests_and_answers_good_ones(keys, tm
     ping = key.seal(TO_HOST, {"run": "r1", "seq": 1, "op": "ping"})
     daemon._request(ping)
     assert len(daemon.pub.sent) == 1 and key.open(FROM_HOST, daemon.pub.sent[0])["re"] == 1  # positive control
-    daemon._request(ping)  # replayed
+    daemon._request(ping)  # a copy of a request already handled: ignored (the channel moving between sessions delivers such)
     daemon._request(b"garbage")
     daemon._request(load_key(keys / "C.host").seal(TO_HOST, {"run": "r1", "seq": 2, "op": "ping"}))  # C's key
     daemon._request(key.seal(TO_HOST, {"run": "r1", "seq": 3}))  # no op
+    daemon._request(key.seal(TO_HOST, {"run": "r1", "seq": 0, "op": "ping"}))  # older than the last: a replay
     assert daemon.rejected == 4 and len(daemon.pub.sent) == 1
     daemon._request(key.seal(TO_HOST, {"run": "r1", "seq": 4, "op": "start", "name": "x", "args": [], "fork": True}))
     reply = key.open(FROM_HOST, daemon.pub.sent[-1])
