@@ -105,9 +105,7 @@ class Agent:
         self.tap.subscribe(self.session, keys.clock)
         if self.leader:
             self.tap.subscribe(self.session, keys.decision(self.leader))
-        # BLOCK in lockstep (every message is needed), DROP in real time (see world/process.py)
-        congestion = zenoh.CongestionControl.BLOCK if self.mode == "lockstep" else zenoh.CongestionControl.DROP
-        self.pub = self.session.declare_publisher(keys.decision(rid), congestion_control=congestion)
+        self.pub = self.session.declare_publisher(keys.decision(rid), congestion_control=zenoh.CongestionControl.BLOCK)
         faults = self.scenario.faults
         links = {f: faults.link(f) for f in ("pose", "plan") if faults.link(f)}
         if links:

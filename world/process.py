@@ -83,15 +83,9 @@ class World:
 
     # ------------------------------------------------------------ bus
     def _publishers(self):
-        # Lockstep needs every message (BLOCK: wait for room in a full queue). In real time a late
-        # message is worthless, and waiting is harmful: routers forward with the message's own
-        # congestion control, so one host whose link is cut (its queue full until the lease
-        # runs out and after) would stall the router's forwarding to everyone (measured: 1.6 s of
-        # every robot's commands missing while host B was cut). DROP there; the clock stays BLOCK.
         block = zenoh.CongestionControl.BLOCK
-        data = block if self.mode == "lockstep" else zenoh.CongestionControl.DROP
-        self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=data) for rid in self.ids}
-        self._poses_pub = self.session.declare_publisher(self.keys.poses, congestion_control=data)
+        self._pose_pub = {rid: self.session.declare_publisher(self.keys.pose(rid), congestion_control=block) for rid in self.ids}
+        self._poses_pub = self.session.declare_publisher(self.keys.poses, congestion_control=block)
         self._clock_pub = self.session.declare_publisher(self.keys.clock, congestion_control=block)
 
     FINAL_LINGER = 0.2  # s between the final clock message and closing the session
