@@ -57,6 +57,18 @@ class RobotConfig:
     terminal: str | None  # terminal law of a dual-mode robot
     robust: RobustParams | None
     sbc: SBCParams | None
+    safety_radius: float = 3.0  # the robot's safety circle (two robots keep the sum of theirs apart)
+
+
+SAFETY_RADIUS = 3.0  # default: the size robots are drawn at (world/recording.py); the paper gives no units
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static circular obstacle: robots keep their safety radius plus `radius` from `center`."""
+
+    center: tuple[float, float]
+    radius: float
 
 
 # the links of the control loop a fault can be injected on: "pose" (world -> robot), "plan" (a
@@ -120,6 +132,7 @@ class Scenario:
     faults: Faults = Faults()
     supervision: Supervision = Supervision()
     placement: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (host, pieces): where `fleet run` starts them
+    obstacles: tuple[Obstacle, ...] = ()
 
     def host_of(self, piece: str) -> str | None:
         """The host a piece (a robot id, "world" or "recorder") is placed on; None: the launcher's."""
@@ -244,8 +257,10 @@ INVARIANCE_STEPS = 10  # default M of [mpc] invariance_steps (agents/mpc.py)
 _MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "invariance_steps")
 _ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 _SBC_KEYS = ("k1", "k2", "d")
-_SECTION_KEYS = {"limits": _LIMITS_KEYS, "mpc": _MPC_KEYS, "robust": _ROBUST_KEYS, "sbc": _SBC_KEYS}
-_ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "limits", "mpc", "robust", "sbc")
+_SAFETY_KEYS = ("radius",)
+_SECTION_KEYS = {"limits": _LIMITS_KEYS, "mpc": _MPC_KEYS, "robust": _ROBUST_KEYS, "sbc": _SBC_KEYS, "safety": _SAFETY_KEYS}
+_ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "limits", "mpc", "robust", "sbc",
+               "safety")
 
 
 def _interval(value: Any, field: str) -> tuple[float, float]:
@@ -385,15 +400,18 @@ def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
     law = terminal if controller == "dual-mode" else controller
     robust = _robust(defaults, table, where) if law == "robust" else None
     sbc = _sbc(defaults, table, where) if law == "sbc" else None
+    safety, names = _merged(defaults, table, "safety", where)
+    radius, field = _get(safety, names, "radius", f"{where}.safety", SAFETY_RADIUS)
+    radius = _positive(_number(radius, field), field)
     return RobotConfig(
         id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
-        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc,
+        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, safety_radius=radius,
     )
 
 
 def parse(raw: dict) -> Scenario:
     """Validate raw TOML tables into a Scenario."""
-    _check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement"), "")
+    _check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement", "obstacles"), "")
     head = _table(_require(raw, "scenario", "scenario"), "scenario")
     _check_keys(head, ("name", "description", "dt", "duration"), "scenario")
     name = _string(_require(head, "name", "scenario.name"), "scenario.name")
@@ -423,7 +441,7 @@ def parse(raw: dict) -> Scenario:
     ids = {r.id for r in robots}
     scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph,
                         faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})),
-                        placement=parse_placement(raw.get("placement", {}), ids))
+                        placement=parse_placement(raw.get("placement", {}), ids), obstacles=_obstacles(raw.get("obstacles", [])))
     for r in robots:
         if r.leader is not None and r.mpc is not None:
             available = scenario.plan_length(r.leader)
@@ -471,6 +489,20 @@ def _faults(raw: Any, ids: set[str]) -> Faults:
             raise ScenarioError(f"faults.clock_offset.{piece}", "must name a robot or the world")
         offsets.append((piece, _number(seconds, f"faults.clock_offset.{piece}")))
     return Faults(seed=seed, links=tuple(links), stalls=tuple(stalls), ignore_stop=tuple(ignore), clock_offsets=tuple(offsets))
+
+
+def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
+    if not isinstance(raw, list):
+        raise ScenarioError("obstacles", f"must be an array of tables ([[obstacles]]), got {_describe(raw)}")
+    out = []
+    for i, item in enumerate(raw):
+        where = f"obstacles[{i}]"
+        table = _table(item, where)
+        _check_keys(table, ("center", "radius"), where)
+        center = _vector(_require(table, "center", f"{where}.center"), f"{where}.center", 2)
+        radius = _positive(_number(_require(table, "radius", f"{where}.radius"), f"{where}.radius"), f"{where}.radius")
+        out.append(Obstacle(center=(center[0], center[1]), radius=radius))
+    return tuple(out)
 
 
 def parse_placement(raw: Any, ids: set[str], where: str = "placement") -> tuple[tuple[str, tuple[str, ...]], ...]:
@@ -576,10 +608,13 @@ def dumps(raw: dict) -> str:
         for name, sub in table.items():
             if isinstance(sub, dict):
                 lines += [f"[{section}.{key(name)}]", *(f"{key(k)} = {value(v)}" for k, v in sub.items()), ""]
-    for robot in raw.get("robots", []):
-        lines += ["[[robots]]", *(f"{key(k)} = {value(v)}" for k, v in robot.items()), ""]
+    for table_name in ("robots", "obstacles"):
+        items = raw.get(table_name, [])
+        for item in items if isinstance(items, list) else []:
+            if isinstance(item, dict):
+                lines += [f"[[{table_name}]]", *(f"{key(k)} = {value(v)}" for k, v in item.items()), ""]
     for name, v in raw.items():  # anything else (invalid, but kept so validation can name it)
-        if name not in (*sections, "robots"):
+        if name not in (*sections, "robots", "obstacles") or not isinstance(v, (dict, list)):
             lines.insert(0, f"{key(name)} = {value(v)}")
     return "\n".join(lines) + "\n"
 

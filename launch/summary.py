@@ -158,7 +158,38 @@ def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
     }
 
 
+def separation(scenario: Scenario, record: RunRecord) -> tuple[dict, list[dict]]:
+    """Over every recorded pose q(0..K): per robot, the smallest distance to every other robot
+    and obstacle ("obstacle <n>") and the steps closer than the safety distance (the sum of the
+    safety radii); and the pairs that came closer than it, nearest first."""
+    ids = record.robot_ids
+    xy = record.poses[:, :, :2]  # (K + 1, N, 2)
+    radius = np.array([scenario.robot(rid).safety_radius for rid in ids])
+    others = [(f"robot {b}", xy[:, n], radius[n]) for n, b in enumerate(ids)]
+    others += [(f"obstacle {m}", np.broadcast_to(np.array(o.center), xy[:, 0].shape), o.radius)
+               for m, o in enumerate(scenario.obstacles)]
+    per_robot: dict[str, dict] = {rid: {"min_distance": {}, "steps_unsafe": {}} for rid in ids}
+    pairs = []
+    for a, rid in enumerate(ids):
+        for name, where, r_other in others:
+            if name == f"robot {rid}":
+                continue
+            distance = np.linalg.norm(xy[:, a] - where, axis=1)
+            unsafe = distance < radius[a] + r_other
+            per_robot[rid]["min_distance"][name] = round(float(distance.min()), 6)
+            per_robot[rid]["steps_unsafe"][name] = int(unsafe.sum())
+            if unsafe.any() and (name.startswith("obstacle") or ids.index(name.split(" ", 1)[1]) > a):
+                pairs.append({"between": [f"robot {rid}", name], "min_distance": round(float(distance.min()), 6),
+                              "safety_distance": float(radius[a] + r_other), "steps_unsafe": int(unsafe.sum()),
+                              "first_step": int(np.argmax(unsafe)), "closest_step": int(np.argmin(distance))})
+    return per_robot, sorted(pairs, key=lambda p: p["min_distance"])
+
+
 def build_summary(scenario: Scenario, record: RunRecord, *, mode: str) -> dict:
+    robots = {rid: robot_summary(scenario, record, rid) for rid in record.robot_ids}
+    per_robot, unsafe = separation(scenario, record)
+    for rid, entry in per_robot.items():
+        robots[rid]["separation"] = entry
     return {
         "scenario": scenario.name,
         "mode": mode,
@@ -166,7 +197,8 @@ def build_summary(scenario: Scenario, record: RunRecord, *, mode: str) -> dict:
         "steps": record.steps,
         "sim_time": record.steps * scenario.dt,
         "wall_time": record.wall_time,
-        "robots": {rid: robot_summary(scenario, record, rid) for rid in record.robot_ids},
+        "robots": robots,
+        "unsafe_pairs": unsafe,
     }
 
 
@@ -188,4 +220,9 @@ def format_summary(summary: dict) -> str:
             f"{rid:>6} {r['leader'] or '-':>6} {r['controller']:>16} {errors}  {str(r['first_terminal_step'] if r['first_terminal_step'] is not None else '-'):>9}"
             f" {str(r['input_bound_violations'] if r['input_bound_violations'] is not None else '-'):>6} {lyap:>7} {solve:>17}  {modes}"
         )
+    unsafe = summary.get("unsafe_pairs") or []
+    lines.append("closer than the safety distance: " + ("none" if not unsafe else f"{len(unsafe)} pairs"))
+    for pair in unsafe[:10]:
+        lines.append(f"  {' - '.join(pair['between'])}: {pair['min_distance']:.2f} at step {pair['closest_step']} "
+                     f"(safety {pair['safety_distance']:g}; {pair['steps_unsafe']} steps from step {pair['first_step']})")
     return "\n".join(lines)

@@ -4,7 +4,9 @@ columns (`rr.send_columns`), one call per entity per batch. Only the recorder us
 Every robot has one colour everywhere (map, root's frame and plots: `robot_colours`); the ring
 around a robot is the colour of its mode. Entities (each archetype carries the whole fleet at
 once; robots in the scenario's order):
-  map/robots, map/bodies   an arrow per robot in a ring (as the paper draws robots), labelled
+  map/obstacles            the scenario's obstacles (grey circles), static
+  map/robots, map/bodies   an arrow per robot in a ring (as the paper draws robots; the ring is its
+                           safety circle, of radius safety.radius), labelled
   map/trail                each robot's position at every step (the view shows all steps up to
                            the time cursor: the trails)
   map/predicted            each robot's predicted path: its cmd u(k) then its plan, on the model
@@ -124,6 +126,7 @@ class Recording:
         self.limits = None if not limited else (
             (min(b.v_min for b in limited), max(b.v_max for b in limited)), (min(b.w_min for b in limited), max(b.w_max for b in limited)))
         self.horizon = max(scenario.plan_length(rid) for rid in self.ids) + 1  # cmd, then the plan
+        self.rings = np.repeat([[r.safety_radius] for r in robots], 2, axis=1)  # (N, 2): each robot's safety circle
         self._modes: list = [None] * len(self.ids)
         self._entered: set[int] = set()
         self._rejected = [0] * len(self.ids)
@@ -158,6 +161,11 @@ class Recording:
             rr.log(f"{group}/predicted", rr.LineStrips2D.from_fields(colors=self.colours, radii=0.2), static=True)
             rr.log(f"{group}/slots", rr.Points2D.from_fields(colors=follower_colours, radii=0.9), static=True)
         rr.log("map/trail", rr.Points2D.from_fields(colors=self.colours, radii=0.4), static=True)
+        obstacles = self.scenario.obstacles
+        if obstacles:
+            rr.log("map/obstacles", rr.Ellipses2D(centers=[o.center for o in obstacles], half_sizes=[(o.radius, o.radius) for o in obstacles],
+                                                  colors=[(90, 90, 90)] * len(obstacles), line_radii=0.5,
+                                                  labels=[f"obstacle {m}" for m in range(len(obstacles))]), static=True)
         rr.log("map/edges", rr.LineStrips2D.from_fields(colors=[(90, 90, 90)], radii=0.15), static=True)
 
     def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
@@ -270,7 +278,7 @@ class Recording:
         for group, prefix in (("map", ""), ("frame", "frame_")):
             positions, n = stacked(f"{prefix}positions")
             send(f"{group}/robots", rr.Arrows2D.columns(origins=positions, vectors=stacked(f"{prefix}headings")[0]), n)
-            send(f"{group}/bodies", rr.Ellipses2D.columns(centers=positions, half_sizes=np.full_like(positions, RADIUS),
+            send(f"{group}/bodies", rr.Ellipses2D.columns(centers=positions, half_sizes=np.tile(self.rings, (len(rows), 1)),
                                                           colors=rings), n)
             strips, n = stacked(f"{prefix}predicted")
             send(f"{group}/predicted", rr.LineStrips2D.columns(strips=strips), n)
