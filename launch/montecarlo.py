@@ -32,7 +32,7 @@ from agents.dualmode import MPCController
 from agents.mpc import FormationOCP, stage_cost
 from launch.runner import run_in_process
 from launch.scenario import parse
-from launch.summary import LemmaStep, lemma_steps, robot_summary
+from launch.summary import LemmaStep, lemma_steps, robot_summary, separation
 
 FAILURES = {
     "candidate infeasible": "the shifted candidate ends outside X_f at k+1 (X_f not invariant under the sampled, "
@@ -123,6 +123,7 @@ def run_trial(raw: dict) -> dict:
 
 def summarise_trial(scenario, record, captured) -> dict:
     robots = {}
+    apart, _ = separation(scenario, record)
     for robot in scenario.robots:
         if robot.leader is None:
             continue
@@ -145,6 +146,8 @@ def summarise_trial(scenario, record, captured) -> dict:
             "lemma_leader_changed_checked": len(changed),
             "lemma_leader_changed_violations": sum(s["failure"] is not None for s in changed),
             "lemma_failures": bad,
+            "min_separation": min(apart[robot.id]["min_distance"].values(), default=None),  # to any robot or obstacle
+            "unsafe_steps": sum(apart[robot.id]["steps_unsafe"].values()),
         }
     return robots
 
@@ -213,13 +216,16 @@ def table(results: list[dict]) -> list[dict]:
             "leader_changed_violations": sum(p["lemma_leader_changed_violations"] for p in per),
             "input_bound_violations": sum(p["input_bound_violations"] or 0 for p in per),
             "solver_failures": sum(p["solver_failures"] for p in per), "failures_by_link": links,
+            "trials_unsafe": sum(p["unsafe_steps"] > 0 for p in per),
+            "min_separation": min((p["min_separation"] for p in per if p["min_separation"] is not None), default=None),
         })
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     head = (f"{'robot':>5} {'leader':>10} {'converged':>9} {'X_f at med/max':>14} {'Lemma checked':>13} {'viol':>5} "
-            f"{'trials':>6} {'worst':>9}  {'leader changed plan':>19}  {'U viol':>6} {'fallback':>8}  failures by link")
+            f"{'trials':>6} {'worst':>9}  {'leader changed plan':>19}  {'U viol':>6} {'fallback':>8} {'unsafe':>6} {'min sep':>7}"
+            f"  failures by link")
     lines = [head]
     for r in rows:
         entry = f"{r['first_terminal_step']['median']:.0f}/{r['first_terminal_step']['max']}" if r["first_terminal_step"] else "-"
@@ -228,7 +234,8 @@ def format_table(rows: list[dict]) -> str:
         links = ", ".join(f"{k} {v}" for k, v in sorted(r["failures_by_link"].items())) or "-"
         lines.append(f"{r['robot']:>5} {r['leader'] + ' ' + r['leader_controller'][:6]:>10} {r['converged']:>4}/{r['trials']:<4} "
                      f"{entry:>14} {r['lemma_checked']:>13} {r['lemma_violations']:>5} {r['trials_with_violations']:>6} {worst:>9}  "
-                     f"{changed:>19}  {r['input_bound_violations']:>6} {r['solver_failures']:>8}  {links}")
+                     f"{changed:>19}  {r['input_bound_violations']:>6} {r['solver_failures']:>8} {r['trials_unsafe']:>6} "
+                     f"{'-' if r['min_separation'] is None else format(r['min_separation'], '.2f'):>7}  {links}")
     seen = sorted({link.split(" (")[0] for r in rows for link in r["failures_by_link"]})
     lines += [f"  {link}: {FAILURES[link]}" for link in seen]
     return "\n".join(lines)
