@@ -34,6 +34,7 @@ from pathlib import Path
 import zenoh
 
 from launch.hostkeys import FROM_HOST, TO_HOST, HostKey, SealError
+from launch.security import write_private
 from launch.supervisor import Supervisor, free_port, wait_for_port
 from protocol.bus import zenoh_config
 from protocol.keys import HostKeys
@@ -53,14 +54,6 @@ def _fill(value, names: dict[str, str]):
     if isinstance(value, dict):
         return {k: _fill(v, names) for k, v in value.items()}
     return value
-
-
-def _private_file(path: Path, text: str) -> None:
-    import os
-
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
 
 
 class HostedRun:
@@ -98,7 +91,7 @@ class HostDaemon:
             return None
         files = {"ca.pem": self.key.ca_pem, "host.pem": self.key.cert_pem, "host.key": self.key.key_pem}
         for file_name, text in files.items():
-            _private_file(self.work / file_name, text)
+            write_private(self.work / file_name, text)
         return {"root_ca_certificate": str(self.work / "ca.pem"), "connect_certificate": str(self.work / "host.pem"),
                 "connect_private_key": str(self.work / "host.key"), "enable_mtls": True}
 
@@ -261,12 +254,12 @@ class HostDaemon:
         for relative, text in message["files"].items():
             path = directory / relative
             path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-            _private_file(path, text)
+            write_private(path, text)
         scheme = "tls" if message["tls"] else "tcp"
         port = free_port()
         run.endpoint = f"{scheme}/127.0.0.1:{port}"
         config = _fill(message["router"], {"dir": str(directory / "security"), "listen": run.endpoint})
-        _private_file(directory / "security" / "router.json5", json.dumps(config, indent=1) + "\n")
+        write_private(directory / "security" / "router.json5", json.dumps(config, indent=1) + "\n")
         self.run = run
         run.supervisor.start("router", ["router", "--listen", run.endpoint, "--config", str(directory / "security" / "router.json5")])
         if not wait_for_port(port, 20.0):

@@ -31,6 +31,7 @@ import msgpack
 from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
+from launch.security import write_private
 from launch.tls import make_ca
 from protocol.keys import NAME
 
@@ -89,13 +90,6 @@ class HostKey:
         return f"formation-fleet/{self.host}/{direction}".encode()
 
 
-def _private(path: Path, text: str) -> Path:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    return path
-
-
 def make_keys(directory: Path, hosts: list[str]) -> list[Path]:
     """The CA (made on first use) and one key file per host; an existing host file is kept
     (delete it to make a new one: the copy on that host must be replaced too)."""
@@ -110,7 +104,7 @@ def make_keys(directory: Path, hosts: list[str]) -> list[Path]:
         if path.exists():
             continue
         cert_pem, key_pem = ca.client_certificate(f"fleet host {host}")
-        _private(path, json.dumps({"host": host, "secret": os.urandom(32).hex(), "ca": ca.cert_pem,
+        write_private(path, json.dumps({"host": host, "secret": os.urandom(32).hex(), "ca": ca.cert_pem,
                                    "cert": cert_pem, "key": key_pem}) + "\n")
         written.append(path)
     return written

@@ -48,7 +48,8 @@ class Security:
         return self.credentials[f"robot-{robot_id}"]
 
 
-def _private(path: Path, text: str) -> Path:
+def write_private(path: Path, text: str) -> Path:
+    """Write `text` to `path`, readable by this user only (0600)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
@@ -157,7 +158,7 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str, 
     local = {u: [_piece(u)] for u in every if _piece(u) not in elsewhere}
     users = {**local, **{f"router-{h}": list(pieces) for h, pieces in placement.items()}}
     dictionary_users = {**{u: passwords[u] for u in users}, **{f"host-{h}": p for h, p in (host_passwords or {}).items()}}
-    dictionary = _private(directory / "passwords.txt", "".join(f"{u}:{p}\n" for u, p in dictionary_users.items()))
+    dictionary = write_private(directory / "passwords.txt", "".join(f"{u}:{p}\n" for u, p in dictionary_users.items()))
     router = {
         "mode": "router",
         "scouting": {"multicast": {"enabled": False}},
@@ -171,8 +172,8 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str, 
         router["transport"].setdefault("link", {})["tls"] = router_tls
     if "world" in elsewhere:  # the world's host's router stamps what the world receives (its clock)
         router["timestamping"] = {"enabled": {"router": False, "peer": False, "client": False}}
-    router_config = _private(directory / "router.json5", json.dumps(router, indent=1) + "\n")
-    credentials = {u: _private(directory / f"{u}.json", json.dumps({"user": u, "password": passwords[u]}) + "\n") for u in every}
+    router_config = write_private(directory / "router.json5", json.dumps(router, indent=1) + "\n")
+    credentials = {u: write_private(directory / f"{u}.json", json.dumps({"user": u, "password": passwords[u]}) + "\n") for u in every}
     observer = {
         "mode": "client",
         "connect": {"endpoints": [endpoint]},
@@ -181,7 +182,7 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str, 
     }
     if tls is not None:
         observer["transport"]["link"] = {"tls": tls}
-    observer_config = _private(run_dir / "observer.json5", json.dumps(observer, indent=1) + "\n")
+    observer_config = write_private(run_dir / "observer.json5", json.dumps(observer, indent=1) + "\n")
     return Security(directory, router_config, credentials, observer_config, passwords, zid, dict(host_passwords or {}))
 
 

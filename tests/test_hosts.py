@@ -21,6 +21,7 @@ pytestmark = pytest.mark.fleet
 PROBE = [sys.executable, str(Path(__file__).resolve().parent / "host_probe.py")]
 CHAIN = str(scenario_path("paper-c-chain5"))
 CHAIN_PLACEMENT = {"B": "3", "C": "4,5"}
+REALTIME = ("--mode", "realtime", "--set", "scenario.dt=0.1")
 
 
 @pytest.fixture(autouse=True)
@@ -110,8 +111,7 @@ def _lost_and_back(fleet: HostedFleet, at_ns: int) -> float:
 
 
 def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_returns(tmp_path):
-    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, "--mode", "realtime", "--set", "scenario.dt=0.1",
-                     "--set", "scenario.duration=25.0") as fleet:
+    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *REALTIME, "--set", "scenario.duration=25.0") as fleet:
         fleet.wait_started()
         time.sleep(6.0)
         cut_ns = time.time_ns()
@@ -148,8 +148,7 @@ def _events(path: Path) -> list[str]:
 
 
 def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_reported_as_not_rejoining(tmp_path):
-    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, "--mode", "realtime", "--set", "scenario.dt=0.1",
-                     "--set", "scenario.duration=15.0") as fleet:
+    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *REALTIME, "--set", "scenario.duration=15.0") as fleet:
         fleet.wait_started()
         time.sleep(4.0)
         killed_ns = time.time_ns()

@@ -10,14 +10,13 @@ is). The recorder reads the bus in batches every TICK, off the fleet's critical 
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from launch.scenario import Scenario
-from protocol.bus import Rejections, Tap, decode_observed
+from protocol.bus import APPEARED, Inbox, Rejections, Tap, decode_observed
 from protocol.keys import Keys
 from protocol.messages import MessageError
 from protocol.process import StopFlag, instance_id, settle_memory
@@ -50,8 +49,7 @@ class Recorder:
         self.rows = {"poses": len(self.ids), **{rid: scenario.plan_length(rid) for rid in self.ids}}
         self.recording: Recording | None = None
         self.newest = 0  # the newest step whose poses came in
-        self._tokens: list[tuple[bool, str]] = []  # robots' liveliness changes, stashed by Zenoh's thread
-        self._tokens_lock = threading.Lock()
+        self.tokens = Inbox(self.rejections)  # the robots' liveliness changes
         self._instances: dict[str, set[str]] = {}
         self._lost: set[str] = set()
 
@@ -103,7 +101,7 @@ class Recorder:
         self.recording.event(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots", t=0.0)
         for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
             self.tap.subscribe(self.session, key)
-        watcher = self.session.liveliness().declare_subscriber(self.keys.alive_role("robot"), self._stash_token, history=True)
+        self.tokens.watch_liveliness(self.session, self.keys.alive_role("robot"))
         token = self.session.liveliness().declare_token(self.keys.alive("recorder", "recorder", instance_id()))
         settle_memory()
         try:
@@ -118,21 +116,15 @@ class Recorder:
                 self.close()  # the file first: it is what a stop must not lose
             finally:
                 token.undeclare()
-                watcher.undeclare()
-
-    def _stash_token(self, sample) -> None:
-        import zenoh
-
-        with self._tokens_lock:
-            self._tokens.append((sample.kind == zenoh.SampleKind.PUT, str(sample.key_expr)))
+                self.tokens.unsubscribe_all()
 
     def _liveliness(self) -> None:
         """A robot whose last token vanished during the run is lost, one whose token comes back
         after that is back: events at the newest step (what the world concludes from the same
         tokens, as the recording sees it)."""
-        with self._tokens_lock:
-            changes, self._tokens = self._tokens, []
-        for appeared, key in changes:
+        while (item := self.tokens.get(0)) is not None:
+            key, marker, _ = item
+            appeared = marker is APPEARED
             parsed = self.keys.parse_alive(key)
             if parsed is None or parsed[1] not in self.ids:
                 continue
