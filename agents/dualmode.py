@@ -19,12 +19,25 @@ Choices where the paper is silent (the README lists them too):
 - Terminal constraint unattainable (the soft constraint of agents/mpc.py is violated and no
   feasible warm start exists): the solver's best sequence is applied; mode "relaxed".
 - Conventional MPC: no X_f and no terminal controller; the warm start repeats the last input.
+
+Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
+- The robots and obstacles in range fill the problem's slots; with none in range the problem is
+  exactly the paper's (every slot parked), with some the distance constraints are part of (7).
+- The terminal laws know nothing of collisions. In X_f the terminal input is applied only if the
+  sequence it predicts (u^T(k), then the 2b rollout) keeps every distance; otherwise the robot
+  leaves terminal mode for this step and solves (7) with the constraints (status says so).
+- The warm start is kept only if it keeps every distance too.
+- Decision.avoid: "off" (nothing in range), "clear" (in range, no constraint binds), "active"
+  (a distance constraint binds: the plan is bent by it), "relaxed" (the plan intrudes: the
+  exact penalty's slack is in use); Decision.clearance: the smallest predicted distance minus
+  the required one over the horizon.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from agents.avoidance import Slots
 from agents.formation import SetPoint
 from agents.geometry import cartesian_error
 from agents.mpc import FormationOCP, MPCParams, OCPResult, q_norm2
@@ -36,9 +49,14 @@ from agents.types import Decision, Observation
 class MPCController:
     """Dual-mode MPC when `terminal_law` is given (with params.terminal_radius), else conventional MPC."""
 
-    def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams, terminal_law=None, ocp=None):
+    ACTIVE = 1e-2  # clearance (length) under which a distance constraint counts as binding
+    INTRUSION = 1e-3  # clearance under which the plan counts as intruding (avoidance relaxed)
+
+    def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams, terminal_law=None, ocp=None,
+                 radius: float = 0.0, obstacles=()):
         """`ocp` replaces the problem's solver (an object with FormationOCP's `solve`/`evaluate`),
-        for benchmarks against other solvers; by default FormationOCP."""
+        for benchmarks against other solvers; by default FormationOCP. radius: this robot's
+        safety radius; obstacles: the scenario's (both used with params.avoid only)."""
         if (terminal_law is None) != (params.terminal_radius is None):
             raise ValueError("dual-mode MPC needs both a terminal law and a terminal radius")
         self.dt = dt
@@ -52,6 +70,8 @@ class MPCController:
             terminal_law, bounds=params.bounds, horizon=params.horizon, leader_horizon=params.horizon)
         self._memory = None if terminal_law is None else terminal_law.initial_memory()
         self.last_mpc: dict | None = None  # what the last MPC step weighed (for Lemma 4.3's diagnosis)
+        self.slots = None if params.avoid is None else Slots(params.avoid, params.horizon, radius, obstacles)
+        self._left_terminal = False
 
     def in_terminal_region(self, x_e) -> bool:
         r = self.params.terminal_radius
@@ -62,10 +82,14 @@ class MPCController:
         leader_plan = obs.leader_plan[: self.horizon]
         x_e = cartesian_error(q_i, q_j, self.setpoint.cartesian)
         self.last_mpc = None
+        slots, near = self.slots.fill(q_j, obs.neighbours) if self.slots is not None else (None, 0)
+        decision = None
         if self.in_terminal_region(x_e):
             decision = self._terminal_step(q_i, q_j, leader_plan)
-        else:
-            decision = self._mpc_step(q_i, q_j, leader_plan)
+            if near:
+                decision = self._if_safe(decision, self.ocp.parameters(q_j, q_i, leader_plan, slots))
+        if decision is None:
+            decision = self._mpc_step(q_i, q_j, leader_plan, slots, near)
         if self.terminal is not None:
             self._memory = self.terminal.memory_after(q_i, q_j, decision.u)
         self._plan = decision.plan
@@ -76,30 +100,50 @@ class MPCController:
         plan = self.terminal.rollout(q_i, q_j, u, leader_plan)
         return Decision(u=u, plan=plan, mode="terminal", status=status)
 
-    def _mpc_step(self, q_i, q_j, leader_plan) -> Decision:
-        p = self.ocp.parameters(q_j, q_i, leader_plan)
+    def _if_safe(self, decision: Decision, p) -> Decision | None:
+        """The terminal decision, if the sequence it predicts keeps every distance, else None."""
+        clearance = self.ocp.evaluate(np.vstack([decision.u, decision.plan[:-1]]), p)[3]
+        if clearance < 0:
+            self._left_terminal = True
+            return None
+        return Decision(u=decision.u, plan=decision.plan, mode=decision.mode, status=decision.status,
+                        avoid=self._avoid_word(clearance), clearance=clearance)
+
+    def _avoid_word(self, clearance: float) -> str:
+        if clearance < -self.INTRUSION:
+            return "relaxed"
+        return "active" if clearance < self.ACTIVE else "clear"
+
+    def _mpc_step(self, q_i, q_j, leader_plan, slots=None, near: int = 0) -> Decision:
+        p = self.ocp.parameters(q_j, q_i, leader_plan, slots)
         tol = FormationOCP.FEASIBILITY_TOL
         candidate = self.params.bounds.clip(self._plan)
-        cand_cost, cand_excess, cand_errors = self.ocp.evaluate(candidate, p)
-        cand_ok = cand_excess <= tol and np.isfinite(cand_cost)
+        cand_cost, cand_excess, cand_errors, cand_clear = self.ocp.evaluate(candidate, p)
+        cand_ok = cand_excess <= tol and np.isfinite(cand_cost) and cand_clear >= -self.INTRUSION
         try:
             result = self.ocp.solve(p=p, guess=self._plan)
         except (RuntimeError, ValueError, FloatingPointError) as error:  # CasADi reports failures as RuntimeError
-            result = OCPResult(candidate, cand_cost, cand_excess, False, f"solver error: {error}", 0.0, 0)
+            result = OCPResult(candidate, cand_cost, cand_excess, cand_clear, False, f"solver error: {error}", 0.0, 0)
+        intrudes = result.clearance < -self.INTRUSION
         if not result.success:
             used, cost, mode = candidate, cand_cost, "fallback"
-        elif cand_ok and (result.terminal_excess > tol or cand_cost < result.cost):
+        elif cand_ok and (result.terminal_excess > tol or intrudes or cand_cost < result.cost):
             used, cost, mode = candidate, cand_cost, "mpc"
         elif result.terminal_excess > tol:
             used, cost, mode = result.plan, result.cost, "relaxed"
         else:
             used, cost, mode = result.plan, result.cost, "mpc"
         status = result.status if used is result.plan else f"{result.status}; kept warm start"
+        if self._left_terminal:
+            status, self._left_terminal = f"left X_f (terminal input unsafe); {status}", False
         self.last_mpc = {"candidate": candidate, "candidate_cost": cand_cost, "candidate_excess": cand_excess,
                          "candidate_errors": cand_errors,
                          "used_excess": cand_excess if used is candidate else result.terminal_excess}
         plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
-        return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status)
+        clearance = cand_clear if used is candidate else result.clearance
+        avoid, clearance = (self._avoid_word(clearance), clearance) if near else ("off", None)
+        return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status,
+                        avoid=avoid, clearance=clearance)
 
     def _tail(self, q_i, q_j, leader_plan, used) -> np.ndarray:
         """u_j^T(k+H) at the predicted state x_e(k+H) (step 2c); the last input without a terminal law."""

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from agents.avoidance import AvoidParams, Slots, gaps
 from agents.formation import SetPoint
 from agents.geometry import cartesian_error
 from agents.sqp import GaussNewtonSQP
@@ -54,6 +55,7 @@ class MPCParams:
     terminal_penalty: float = 1e4  # rho of the exact L1 penalty on the terminal constraint
     max_iter: int = 30
     invariance_steps: int = 0  # M: the terminal law's predicted closed loop stays in X_f for M steps after x(k+H)
+    avoid: AvoidParams | None = None  # collision avoidance (agents/avoidance.py); None: the paper's problem
 
 
 def switch_root(x_norm2, r: float, band: float):
@@ -123,8 +125,10 @@ def _largest(values):
 
 
 def _build(dt: float, params: MPCParams, law):
-    """(input scale, compiled evaluation, solver) of problem (7)-(9), the set point a parameter."""
+    """(input scale, compiled evaluation, solver) of problem (7)-(9), the set point a parameter;
+    with params.avoid, the distance constraints of agents/avoidance.py on one more slack."""
     H = params.horizon
+    avoid = params.avoid
     # The solver works on inputs scaled by the half-widths of U, so v and w have like sizes.
     scale = np.tile((params.bounds.upper - params.bounds.lower) / 2.0, H)
     U_scaled = ca.SX.sym("U_scaled", 2, H)
@@ -132,27 +136,41 @@ def _build(dt: float, params: MPCParams, law):
     q_j, q_i = ca.SX.sym("q_j", 3), ca.SX.sym("q_i", 3)
     U_i = ca.SX.sym("U_i", 2, H)
     xy, law_xy = ca.SX.sym("setpoint", 2), ca.SX.sym("law_setpoint", 2)
-    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy)
+    slots = ca.SX.sym("slots", Slots(avoid, H, 0.0).size if avoid else 0)
+    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy, slots)
     residuals, terminals, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
                                                 law_setpoint=law_xy)
     J = sum(ca.sumsqr(r) for r in residuals)
     dual = params.terminal_radius is not None
     r2 = params.terminal_radius ** 2 if dual else 0.0
     excess = _largest([ca.sumsqr(t) for t in terminals]) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
-    evaluate = Buffered(compiled(ca.Function("ocp_evaluate", [ca.vec(U_scaled), p], [J, excess, X_e])))
-    lower, upper = np.tile(params.bounds.lower, H) / scale, np.tile(params.bounds.upper, H) / scale
-    if dual:
+    clear = gaps(rollout(dt, H)(q_j, U), avoid, H, slots, rollout(dt, H)) if avoid else []
+    clearance = _smallest(clear) if clear else ca.SX(np.inf)
+    name = "ocp_avoid" if avoid else "ocp"
+    evaluate = Buffered(compiled(ca.Function(f"{name}_evaluate", [ca.vec(U_scaled), p], [J, excess, X_e, clearance])))
+    z, lbz, ubz, cost, extra, constraints, elastic = ca.vec(U_scaled), [], [], 0, [], [], []
+    if dual:  # the terminal constraint's slack
         s = ca.SX.sym("s")
-        z = ca.vertcat(ca.vec(U_scaled), s)
-        solver = GaussNewtonSQP(
-            z=z, p=p, residuals=residuals + [s], linear_cost=params.terminal_penalty * s,
-            constraints=[(t, -r2 - s) for t in terminals], lbz=np.r_[lower, 0.0], ubz=np.r_[upper, np.inf], max_iter=params.max_iter,
-            elastic=2 * H, name="ocp_sqp",
-        )
-    else:
-        solver = GaussNewtonSQP(z=ca.vec(U_scaled), p=p, residuals=residuals, linear_cost=0, lbz=lower, ubz=upper,
-                                max_iter=params.max_iter, name="ocp_sqp")
+        elastic.append(z.shape[0])
+        z, lbz, ubz, cost, extra = ca.vertcat(z, s), [0.0], [np.inf], params.terminal_penalty * s, [s]
+        constraints += [(t, -r2 - s) for t in terminals]
+    if avoid:  # one slack, in units of length, for every distance constraint
+        a = ca.SX.sym("a")
+        elastic.append(z.shape[0])
+        z, lbz, ubz, cost, extra = ca.vertcat(z, a), lbz + [0.0], ubz + [np.inf], cost + avoid.penalty * a, extra + [a]
+        constraints += [(None, -g - a) for g in clear]
+    lower, upper = np.tile(params.bounds.lower, H) / scale, np.tile(params.bounds.upper, H) / scale
+    solver = GaussNewtonSQP(z=z, p=p, residuals=residuals + extra, linear_cost=cost, constraints=constraints,
+                            lbz=np.r_[lower, lbz], ubz=np.r_[upper, ubz], max_iter=params.max_iter, elastic=tuple(elastic),
+                            name=f"{name}_sqp")
     return scale, evaluate, solver
+
+
+def _smallest(values):
+    out = values[0]
+    for v in values[1:]:
+        out = ca.fmin(out, v)
+    return out
 
 
 _PROBLEMS: dict[tuple, tuple] = {}
@@ -163,6 +181,7 @@ class OCPResult:
     plan: np.ndarray  # (H, 2) within U
     cost: float  # J_H at `plan` (stage cost, no penalty)
     terminal_excess: float  # |x_e(k+H)|_Q^2 - r^2 at `plan` (<= 0: terminal constraint met)
+    clearance: float  # the smallest distance minus required distance at `plan` (< 0: too close; inf: no avoidance)
     success: bool
     status: str
     solve_ms: float
@@ -192,32 +211,37 @@ class FormationOCP:
         if key not in _PROBLEMS:  # one per process for every follower with this dt, H, Q, R, U, X_f (and law)
             _PROBLEMS[key] = _build(dt, params, law)
         self._scale, self._evaluate, self._solver = _PROBLEMS[key]
-        self._p = np.zeros(6 + 2 * params.horizon + 4)
-        self._p[-4:-2] = self.setpoint
+        H = params.horizon
+        self._slots = 0 if params.avoid is None else Slots(params.avoid, H, 0.0).size
+        self._p = np.zeros(6 + 2 * H + 4 + self._slots)
+        self._p[6 + 2 * H:8 + 2 * H] = self.setpoint
         if law is not None:
-            self._p[-2:] = law.setpoint
+            self._p[8 + 2 * H:10 + 2 * H] = law.setpoint
 
-    def parameters(self, q_j, q_i, leader_plan) -> np.ndarray:
-        """p = [q_j(k), q_i(k), u_hat_i(k .. k+H-1; k), F^d, the law's set point] (a new array)."""
-        p = self._p
+    def parameters(self, q_j, q_i, leader_plan, slots=None) -> np.ndarray:
+        """p = [q_j(k), q_i(k), u_hat_i(k .. k+H-1; k), F^d, the law's set point, avoidance
+        slots (agents/avoidance.py: Slots.fill; empty without avoidance)] (a new array)."""
+        H = self.params.horizon
+        p = self._p.copy()
         p[0:3], p[3:6] = q_j, q_i
-        p[6:-4] = np.ravel(leader_plan)
-        return p.copy()
+        p[6:6 + 2 * H] = np.ravel(leader_plan)
+        if self._slots:
+            p[10 + 2 * H:] = slots
+        return p
 
-    def evaluate(self, plan: np.ndarray, p: np.ndarray) -> tuple[float, float, np.ndarray]:
-        """(J_H, terminal excess, predicted errors (H, 3)) of an input sequence (H, 2)."""
-        J, excess, X_e = self._evaluate(np.asarray(plan).ravel() / self._scale, p)
-        return float(J[0]), float(excess[0]), X_e.reshape(-1, 3).copy()
+    def evaluate(self, plan: np.ndarray, p: np.ndarray) -> tuple[float, float, np.ndarray, float]:
+        """(J_H, terminal excess, predicted errors (H, 3), clearance) of an input sequence (H, 2)."""
+        J, excess, X_e, clearance = self._evaluate(np.asarray(plan).ravel() / self._scale, p)
+        return float(J[0]), float(excess[0]), X_e.reshape(-1, 3).copy(), float(clearance[0])
 
     def solve(self, *, p: np.ndarray, guess: np.ndarray) -> OCPResult:
         H = self.params.horizon
         z0 = np.asarray(guess, dtype=np.float64).ravel() / self._scale
-        if self.params.terminal_radius is not None:
-            z0 = np.r_[z0, 0.0]
+        z0 = np.r_[z0, np.zeros(self._solver.n - len(z0))]  # the slacks start at 0
         start = time.perf_counter()
         result = self._solver.solve(z0, p)
         solve_ms = (time.perf_counter() - start) * 1e3
         plan = self.params.bounds.clip((result.z[: 2 * H] * self._scale).reshape(H, 2))
-        cost, excess, _ = self.evaluate(plan, p)
+        cost, excess, _, clearance = self.evaluate(plan, p)
         ok = result.success and np.isfinite(cost)
-        return OCPResult(plan, cost, excess, ok, result.status, solve_ms, result.iterations)
+        return OCPResult(plan, cost, excess, clearance, ok, result.status, solve_ms, result.iterations)

@@ -29,6 +29,17 @@ a live instance of robot j (on any host, through the routers) and, if one stays 
 exits with DuplicateRobot (exit 2) before it has sent anything; two that start at once both
 declare, see each other, and the one whose instance id sorts later leaves.
 
+Collision avoidance (agents/avoidance.py): the world's Pose carries the poses of the robots
+within this one's sensing reach (sensing range plus a lead). The agent subscribes to the
+decisions of those of them it gives way to (launch/scenario.py: Scenario.gives_way_to): those in
+reach at the start before it declares its token, the others as they come into reach; a robot out
+of reach for FORGET_STEPS steps is unsubscribed. So it receives their plans, not the whole
+fleet's traffic. The robots within the sensing range are its neighbours: the plans of those it
+gives way to are waited for like the leader's (lockstep) or shifted when late (real time), the
+others stand where they are measured, exactly as the in-process runner (launch/runner.py)
+hands them to the controller. The lead is what lets a subscription declared
+when a robot comes into reach be in place before that robot's plan is needed.
+
 The world's liveliness token is watched: when it vanishes (world killed, router gone, or the
 network cut between this host and the world's) the robot stops commanding (no poses come)
 and waits: in real time for `supervision.rejoin_within` seconds, for the world to come back
@@ -44,6 +55,7 @@ import time
 import numpy as np
 import zenoh
 
+from agents.avoidance import Neighbour, in_range
 from agents.geometry import formation_errors
 from agents.plans import initial_plan
 from agents.types import Observation
@@ -69,6 +81,7 @@ class Agent:
     CLAIM_WAIT = 1.0  # s: a dead instance's token vanishes when its router sees the link close
     STALE_STEPS = 3  # a leader's decision this many steps behind the newest pose is stale
     POLL = 0.002  # s: how often to look for a leader's plan that is not in when the pose is
+    FORGET_STEPS = 20  # a robot out of sensing reach this long is unsubscribed from
 
     def __init__(self, *, scenario: Scenario, robot_id: str, keys: Keys, session: zenoh.Session, log: logging.Logger,
                  mode: str = "lockstep", rtf: float = 1.0, timeout: float = 60.0):
@@ -83,6 +96,11 @@ class Agent:
         self.leader = self.robot.leader
         self.controller = build_controller(scenario, robot_id)
         self.leader_plan_length = scenario.plan_length(self.leader) if self.leader else None
+        self.avoid = self.robot.avoid
+        self.gives_way = frozenset(scenario.gives_way_to(robot_id)) if self.avoid else frozenset()
+        self.watched: dict[str, int] = {}  # robots whose decisions this one subscribes to for avoidance -> last step in reach
+        self.plans: dict[str, dict[int, np.ndarray]] = {}  # the neighbours' plans, by the first step a plan covers
+        self.neighbour_shifted = 0  # neighbours' plans used shifted (late or missing)
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)  # the robot's Pose and the world's liveliness: they wake the loop
         self.tap = Tap(self.rejections)  # the leader's decisions and the clock: read when the loop is awake
@@ -105,6 +123,11 @@ class Agent:
         self.tap.subscribe(self.session, keys.clock)
         if self.leader:
             self.tap.subscribe(self.session, keys.decision(self.leader))
+        if self.avoid:  # the robots in reach at the start: subscribed before the world can start
+            q = self.robot.pose
+            start = {r.id: r.pose for r in self.scenario.robots if r.id in self.gives_way}
+            for other in in_range(q, start, self.scenario.sensing_reach(rid)):
+                self._watch(other, 0)
         self.pub = self.session.declare_publisher(keys.decision(rid), congestion_control=zenoh.CongestionControl.BLOCK)
         faults = self.scenario.faults
         links = {f: faults.link(f) for f in ("pose", "plan") if faults.link(f)}
@@ -112,6 +135,18 @@ class Agent:
             rng = np.random.default_rng([faults.seed, *map(ord, rid)])
             delay_line = DelayLine() if any(link.delay for link in links.values()) else None
             self._links = {f: FaultyLink(link, rng, self.inbox, delay_line) for f, link in links.items()}
+
+    def _watch(self, other: str, k: int) -> None:
+        if other != self.leader:
+            if other not in self.watched:
+                self.tap.subscribe(self.session, self.keys.decision(other))
+                self.plans[other] = {}
+            self.watched[other] = k
+
+    def _unwatch_stale(self, k: int) -> None:
+        for other in [o for o, seen in self.watched.items() if k - seen > self.FORGET_STEPS]:
+            self.tap.unsubscribe(self.keys.decision(other))
+            del self.watched[other], self.plans[other]
 
     def _handle(self, item) -> None:
         key, payload, received_ns = item
@@ -145,6 +180,12 @@ class Agent:
                 k = decision.k + 1  # the plan's first step
                 self._check_step(k, k >= self.k and k not in self.leader_plans)
                 self.leader_plans[k] = decision.plan
+            elif family == "decision" and subject in self.watched:
+                decision = decode(payload, expect="decision", subject=subject, rows=self.scenario.plan_length(subject))
+                self._fresh_plan(decision)
+                k = decision.k + 1
+                self._check_step(k, k >= self.k and k not in self.plans[subject])
+                self.plans[subject][k] = decision.plan
         except MessageError as error:
             self.rejections.add(error, key)
 
@@ -282,17 +323,18 @@ class Agent:
             self._pose_seen_at = time.monotonic()
         leader_pose = np.array(pose.measured[self.leader]) if self.leader else None
         leader_plan, plan_source = self._leader_plan(k)
-        if self.leader and leader_plan is None:
+        near = self._neighbours(k, pose) if self.avoid and not (self.leader and leader_plan is None) else ()
+        if (self.leader and leader_plan is None) or near is None:
             newer = [s for s in self.poses if s > k]
             overdue = time.monotonic() - self._pose_seen_at > self.wait
             if self.mode == "realtime" and newer and overdue:  # this step cannot complete: move on to the newest pose
                 self.k, self._pose_seen_at = max(newer), None
-            return False  # still waiting for the leader
+            return False  # still waiting for the leader or a neighbour
         if k in self.stalls:
             time.sleep(self.stalls.pop(k))  # test double: a control loop that hangs inside a step
         q_j = np.array(pose.pose)
         started = time.perf_counter()
-        obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan)
+        obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan, neighbours=near)
         decision = self.controller.step(obs)
         step_ms = (time.perf_counter() - started) * 1e3
         self.controller_s += step_ms * 1e-3
@@ -306,9 +348,32 @@ class Agent:
         """Drop what is older than step k, keeping the newest plan: it may be all there is."""
         for old in [s for s in self.poses if s < k]:
             del self.poses[old]
-        newest = max(self.leader_plans, default=None)
-        for old in [s for s in self.leader_plans if s < k and s != newest]:
-            del self.leader_plans[old]
+        for plans in (self.leader_plans, *self.plans.values()):
+            newest = max(plans, default=None)
+            for old in [s for s in plans if s < k and s != newest]:
+                del plans[old]
+
+    def _neighbours(self, k: int, pose) -> tuple[Neighbour, ...] | None:
+        """The robots within this one's sensing range, nearest first, with the plans u_hat(.; k)
+        of those it gives way to and zeros (standing) for the others (as launch/runner.py's
+        `neighbours`); None to keep waiting for a plan (lockstep, or real time until `wait` is
+        over: then the last one shifted). Also keeps the subscriptions to the robots in reach."""
+        measured = pose.measured
+        for other in measured:
+            if other in self.gives_way:
+                self._watch(other, k)
+        self._unwatch_stale(k)
+        out = []
+        for n in in_range(pose.pose, measured, self.avoid.range, exclude=self.robot_id):
+            plans = self.leader_plans if n == self.leader else self.plans.get(n)
+            plan = initial_plan(self.scenario.plan_length(n)) if k == 0 or plans is None else plans.get(k)
+            if plan is None:
+                if not (self.mode == "realtime" and time.monotonic() - self._pose_seen_at > self.wait):
+                    return None
+                self.neighbour_shifted += 1
+                plan = self._shifted(plans, k, self.scenario.plan_length(n))
+            out.append(Neighbour(n, np.array(measured[n]), plan, self.scenario.robot(n).safety_radius))
+        return tuple(out)
 
     def _leader_plan(self, k: int) -> tuple[np.ndarray | None, str]:
         """(u_hat_i(.; k), its source), or (None, "") to keep waiting."""
@@ -327,12 +392,16 @@ class Agent:
         return self._shifted_plan(k), "shifted" if self.shifted_in_a_row <= self.leader_plan_length else "lost"
 
     def _shifted_plan(self, k: int) -> np.ndarray:
+        return self._shifted(self.leader_plans, k, self.leader_plan_length)
+
+    @staticmethod
+    def _shifted(plans: dict[int, np.ndarray], k: int, length: int) -> np.ndarray:
         """The last plan advanced to step k, its last input held; zeros before any plan."""
-        older = [s for s in self.leader_plans if s < k]
+        older = [s for s in plans if s < k]
         if not older:
-            return initial_plan(self.leader_plan_length)
+            return initial_plan(length)
         start = max(older)
-        plan = self.leader_plans[start]
+        plan = plans[start]
         shift = min(k - start, len(plan))
         return np.vstack([plan[shift:], np.repeat(plan[-1:], shift, axis=0)])
 
@@ -344,6 +413,8 @@ class Agent:
             k=k, t=k * self.scenario.dt, sender=self.robot_id, stamp_ns=now_ns(), u=tuple(map(float, decision.u)),
             plan=decision.plan, mode=decision.mode, cost=decision.cost, solve_ms=decision.solve_ms,
             status=decision.status[:256], errors=errors, leader_plan=plan_source, step_ms=step_ms, cpu_s=time.process_time(),
-            rejected=self.rejections.nonzero(),
+            rejected=self.rejections.nonzero(), avoid=decision.avoid,
+            clearance=decision.clearance if decision.clearance is not None and np.isfinite(decision.clearance) else None,
+            near=tuple(n.id for n in obs.neighbours[: self.avoid.neighbours]) if self.avoid else (),
         )
         self.pub.put(encode(message))

@@ -2,11 +2,13 @@
 
     min_z  f(z) = sum_m |r_m(z)|^2 + c' z
     s.t.   lbz <= z <= ubz,   g_c(z) = |r_c(z)|^2 + a_c(z) <= 0   (a_c affine; a few such constraints)
+                              g_c(z) <= 0                        (any smooth g_c: only linearised)
 
 Each iteration solves one convex QP (CasADi's `daqp`, a dual active-set solver) built from
-the exact gradient of f and the Gauss-Newton Hessian 2 J_r' J_r + sum_c mu_c 2 J_c' J_c,
-positive semidefinite by construction: no indefinite Hessian to repair, unlike an
-exact-Hessian SQP on the switched cost (5). A backtracking line search on the exact L1 merit
+the exact gradient of f and the Gauss-Newton Hessian 2 J_r' J_r + sum_c mu_c 2 J_c' J_c (the
+second kind of constraint adds no curvature: the avoidance constraints "stay outside a circle"
+are concave, and their curvature would make the Hessian indefinite), positive semidefinite by
+construction: no indefinite Hessian to repair, unlike an exact-Hessian SQP on the switched cost (5). A backtracking line search on the exact L1 merit
 f + nu sum max(0, g) makes every accepted step a descent step. It stops when the QP predicts
 a relative decrease below `rtol` with the constraints met, or after `max_iter` iterations;
 either way the iterate is feasible for the bounds and no worse than the start in merit.
@@ -51,12 +53,13 @@ class GaussNewtonSQP:
     HARD_TOL = 1e-6  # relative: a linearised constraint this far violated means the hard QP is infeasible
 
     def __init__(self, *, z, p, residuals, linear_cost, constraints=(), lbz, ubz, max_iter: int, rtol: float = 1e-6,
-                 elastic: int | None = None, name: str = "sqp"):
-        """residuals: SX vectors r_m; constraints: pairs (r_c, a_c) as above.
+                 elastic: tuple[int, ...] = (), name: str = "sqp"):
+        """residuals: SX vectors r_m; constraints: pairs (r_c, a_c) as above, or (None, g_c).
 
-        elastic: index of a slack variable in z that relaxes the constraints. It is held at its
-        lower bound (hard constraints, well-conditioned QPs) until a QP turns out infeasible;
-        then it is freed up to its upper bound for the rest of the solve (elastic mode).
+        elastic: indices of the slack variables in z that relax the constraints. They are held at
+        their lower bounds (hard constraints, well-conditioned QPs) until a QP turns out
+        infeasible; then they are freed up to their upper bounds for the rest of the solve
+        (elastic mode).
         name: prefix of the compiled functions (identical problems share them)."""
         n, m = z.shape[0], len(constraints)
         r_all = ca.vertcat(*residuals)
@@ -66,6 +69,9 @@ class GaussNewtonSQP:
         hess = 2 * ca.mtimes(jac_r.T, jac_r) + self.REGULARISATION * ca.SX.eye(n)
         g_parts = []
         for c, (r_c, affine) in enumerate(constraints):
+            if r_c is None:
+                g_parts.append(affine)
+                continue
             jac_c = ca.jacobian(r_c, z)
             hess += 2 * mu[c] * ca.mtimes(jac_c.T, jac_c)
             g_parts.append(ca.sumsqr(r_c) + affine)
@@ -88,7 +94,7 @@ class GaussNewtonSQP:
                                9: self._linearise.args[0], 10: self._linearise.args[1]})
         self.n, self.m = n, m
         self.lbz, self.ubz = np.asarray(lbz, dtype=np.float64).copy(), np.asarray(ubz, dtype=np.float64).copy()
-        self.max_iter, self.rtol, self.elastic = max_iter, rtol, elastic
+        self.max_iter, self.rtol, self.elastic = max_iter, rtol, np.array(elastic, dtype=np.int64)
 
     @classmethod
     def _step_function(cls, name, n, m, fg, z, p) -> ca.Function:
@@ -125,7 +131,7 @@ class GaussNewtonSQP:
         lin_args[1][:] = p
         lin_args[3][:] = self.lbz
         lin_args[4][:] = self.ubz
-        hard = self.elastic is not None
+        hard = len(self.elastic) > 0
         if hard:
             lin_args[4][self.elastic] = self.lbz[self.elastic]
         z = lin_args[0]

@@ -48,6 +48,7 @@ class Observation:
     """Robot j's inputs at step k.
 
     pose:        q_j(k) = [x, y, theta] from the world (step 1a, "measure").
+    neighbours:  with collision avoidance, the robots within sensing range (pose, plan, radius).
     leader_pose: q_i(k) as robot i transmitted it, None for the root.
     leader_plan: u_hat_i(.; k), shape (H_i, 2): the plan robot i sent during step k-1
                  (at k = 0 the Algorithm's zeros, see `agents.plans.initial_plan`). None for the root.
@@ -57,6 +58,7 @@ class Observation:
     pose: np.ndarray
     leader_pose: np.ndarray | None = None
     leader_plan: np.ndarray | None = None
+    neighbours: tuple = ()  # agents.avoidance.Neighbour: the robots in sensing range, nearest first (avoidance only)
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,8 @@ class Decision:
     cost:     J_H^*(k) of the applied sequence (stage cost only), None where no MPC ran.
     solve_ms: wall time of the solver call, None where no solver ran.
     status:   the solver's or control law's status word.
+    avoid:    "off", "clear", "active" or "relaxed" (agents/dualmode.py); clearance: the smallest
+              predicted distance minus the required one, None while nothing is in range.
     """
 
     u: np.ndarray
@@ -77,3 +81,5 @@ class Decision:
     cost: float | None = None
     solve_ms: float | None = None
     status: str = "ok"
+    avoid: str = "off"
+    clearance: float | None = None

@@ -3,6 +3,7 @@ in-process reference measured in the same run.
 
     make bench-fleet          (python -m bench.bench_fleet [--sizes 5 10 20 32 64] [--modes lockstep realtime])
     make bench-fleet-quick    (python -m bench.bench_fleet --quick: N = 5, 20, 64, short runs)
+    make bench-fleet-avoid    (python -m bench.bench_fleet --sizes 20 --avoid 45: collision avoidance on)
 
 For each N a chain of N robots like paper-c-chain5 (a scripted leader, N-1 dual-mode followers
 with the robust terminal controller, F = [-20, 0], the same U, H and gains), at dt = 0.1, is
@@ -162,6 +163,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="N = 5, 20, 64; 20 s lockstep, 5 s real-time runs")
     parser.add_argument("--out", type=Path, default=Path("runs") / "bench-fleet.json")
     parser.add_argument("--keep", type=Path, help="keep the runs' directories here (default: a temporary directory)")
+    parser.add_argument("--avoid", type=float, metavar="RANGE",
+                        help="with collision avoidance on, this sensing range (every robot avoids its neighbours in range)")
     args = parser.parse_args(argv)
     if args.quick:
         args.sizes, args.lockstep_duration, args.realtime_duration, args.realtime_duration_64 = [5, 20, 64], 20.0, 5.0, 5.0
@@ -174,7 +177,10 @@ def main(argv=None) -> int:
                 duration = args.lockstep_duration if mode == "lockstep" else (
                     args.realtime_duration_64 if n >= 64 else args.realtime_duration)
                 path = Path(tmp) / f"chain{n}-{mode}.toml"
-                path.write_text(dumps(chain_scenario(n, duration)))
+                raw = chain_scenario(n, duration)
+                if args.avoid:
+                    raw["defaults"]["safety"] = {"radius": 3.0, "avoid": True, "range": args.avoid}
+                path.write_text(dumps(raw))
                 scenario = parse(tomllib.loads(path.read_text()))
                 reference = run_reference(scenario)
                 result = run_fleet(path, Path(tmp) / f"run{n}-{mode}", scenario, mode)

@@ -62,8 +62,8 @@ class OptiIpoptOCP:
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
         self._opti, self._U = opti, U
 
-    def parameters(self, q_j, q_i, leader_plan):
-        return self._exact.parameters(q_j, q_i, leader_plan)
+    def parameters(self, q_j, q_i, leader_plan, slots=None):
+        return self._exact.parameters(q_j, q_i, leader_plan, slots)
 
     def evaluate(self, plan, p):
         return self._exact.evaluate(plan, p)
@@ -85,8 +85,8 @@ class OptiIpoptOCP:
             U, ok, status = opti.debug.value(self._U), False, opti.debug.stats()["return_status"]
         solve_ms = (time.perf_counter() - start) * 1e3
         plan = self.params.bounds.clip(np.asarray(U).reshape(2, H).T)
-        cost, excess, _ = self.evaluate(plan, p)
-        return OCPResult(plan, cost, excess, ok and np.isfinite(cost), status, solve_ms, 0)
+        cost, excess, _, clearance = self.evaluate(plan, p)
+        return OCPResult(plan, cost, excess, clearance, ok and np.isfinite(cost), status, solve_ms, 0)
 
 
 class Recording:
@@ -95,8 +95,8 @@ class Recording:
     def __init__(self, ocp, problems: list):
         self._ocp, self._problems = ocp, problems
 
-    def parameters(self, q_j, q_i, leader_plan):
-        return self._ocp.parameters(q_j, q_i, leader_plan)
+    def parameters(self, q_j, q_i, leader_plan, slots=None):
+        return self._ocp.parameters(q_j, q_i, leader_plan, slots)
 
     def evaluate(self, plan, p):
         return self._ocp.evaluate(plan, p)
@@ -112,9 +112,9 @@ def closed_loop(scenario: Scenario, make_ocp) -> RunRecord:
 
     original = factory.MPCController
 
-    def patched(*, dt, setpoint, params, terminal_law=None):
+    def patched(*, dt, setpoint, params, terminal_law=None, **avoidance):
         robot = next(r for r in scenario.robots if r.setpoint is setpoint)
-        return MPCController(dt=dt, setpoint=setpoint, params=params, terminal_law=terminal_law, ocp=make_ocp(robot))
+        return MPCController(dt=dt, setpoint=setpoint, params=params, terminal_law=terminal_law, ocp=make_ocp(robot), **avoidance)
 
     factory.MPCController = patched
     try:
@@ -251,7 +251,46 @@ def main(argv=None) -> int:
     print(f"the project's solver on the default problem (invariance_steps {sorted(steps)}): "
           f"{len(timed) // args.repeat} problems, median {med_d:.3f} ms, p99 {p99_d:.3f} ms "
           f"({med_d / med_o:.2f}x / {p99_d / p99_o:.2f}x the paper's problem); closed-loop cost {sum(cost_default.values()):.4f}")
+    avoidance_cost(args.repeat)
     return 0
+
+
+AVOIDING = ("crossing-formations", "obstacle-field", "wedge7-scattered")
+
+
+def avoidance_cost(repeat: int) -> None:
+    """Solve times with the distance constraints (4 neighbour and 4 obstacle slots) beside the
+    plain problem (7)-(9) on the very same problems: every follower MPC problem of a closed
+    loop with avoidance on in which a robot or an obstacle was in range, solved `repeat` times
+    by each (the plain one without the slots' parameters)."""
+    import dataclasses
+
+    from agents.avoidance import Slots
+
+    here = Path(__file__).resolve().parent.parent / "launch" / "scenarios"
+    print("avoidance: follower problems with something in range, solved with the distance constraints and without them")
+    print(f"{'scenario':<22} {'problems':>8} {'plain median/p99 ms':>20} {'avoiding median/p99 ms':>23} {'ratio med/p99':>14}")
+    for name in AVOIDING:
+        scenario = load(here / f"{name}.toml")
+        robots = [r for r in scenario.robots if r.mpc is not None and r.leader is not None]
+        laws = {r.id: terminal_law(r, scenario.dt) for r in robots}
+        ours = {r.id: FormationOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=laws[r.id]) for r in robots}
+        plain = {r.id: FormationOCP(dt=scenario.dt, setpoint=r.setpoint, params=dataclasses.replace(r.mpc, avoid=None),
+                                    law=laws[r.id]) for r in robots}
+        problems: dict[str, list] = {r.id: [] for r in robots}
+        closed_loop(scenario, lambda r: Recording(ours[r.id], problems[r.id]))
+        t_plain, t_avoid, count = [], [], 0
+        for robot in robots:
+            empty = Slots(robot.mpc.avoid, robot.mpc.horizon, 0.0).fill((0.0, 0.0), ())[0]
+            for p, guess in problems[robot.id]:
+                if np.array_equal(p[-len(empty):], empty):
+                    continue  # nothing in range: the same problem as the plain one
+                count += 1
+                for _ in range(repeat):
+                    t_avoid.append(ours[robot.id].solve(p=p, guess=guess).solve_ms)
+                    t_plain.append(plain[robot.id].solve(p=p[:-len(empty)], guess=guess).solve_ms)
+        (pm, pp), (am, ap) = _stats(t_plain), _stats(t_avoid)
+        print(f"{name:<22} {count:8d} {pm:9.3f} / {pp:7.3f} {am:12.3f} / {ap:7.3f} {am / pm:8.2f} / {ap / pp:.2f}")
 
 
 if __name__ == "__main__":

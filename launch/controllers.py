@@ -7,6 +7,7 @@ from agents.robust import RobustFormationLaw
 from agents.sbc import SeparationBearingLaw
 from agents.script import ScriptController
 from agents.terminal import FeedbackController
+from agents.waypoints import WaypointController
 from launch.scenario import RobotConfig, Scenario
 
 
@@ -26,7 +27,10 @@ def build_controller(scenario: Scenario, robot_id: str):
     dt = scenario.dt
     if robot.controller == "script":
         return ScriptController(robot.script, dt=dt, horizon=scenario.plan_length(robot_id))
+    avoidance = {"radius": robot.safety_radius, "obstacles": scenario.obstacles}
+    if robot.controller == "waypoints":
+        return WaypointController(robot.route, start=robot.pose, dt=dt, params=robot.mpc, **avoidance)
     if robot.controller in ("mpc", "dual-mode"):
-        return MPCController(dt=dt, setpoint=robot.setpoint, params=robot.mpc, terminal_law=terminal_law(robot, dt))
+        return MPCController(dt=dt, setpoint=robot.setpoint, params=robot.mpc, terminal_law=terminal_law(robot, dt), **avoidance)
     return FeedbackController(terminal_law(robot, dt), bounds=robot.limits, dt=dt, horizon=scenario.plan_length(robot_id),
                               leader_horizon=scenario.plan_length(robot.leader))

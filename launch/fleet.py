@@ -47,6 +47,8 @@ class BusRecord:
         self.costs = [[None] * N for _ in range(K)]
         self.solve_ms = [[None] * N for _ in range(K)]
         self.plans = [[None] * N for _ in range(K)]
+        self.avoid = [["missing"] * N for _ in range(K)]
+        self.clearance = [[None] * N for _ in range(K)]
         self.rejected_by_robot: dict[str, dict[str, int]] = {}
         self.cpu_s: dict[str, list[tuple[int, float]]] = {rid: [] for rid in self.ids}  # (k, cpu_s): first and last
         self.leader_sources = {rid: ["missing"] * K for rid in self.ids}  # telemetry's leader_plan, per step
@@ -102,6 +104,8 @@ class BusRecord:
             self.costs[message.k][n] = message.cost
             self.solve_ms[message.k][n] = message.solve_ms
             self.plans[message.k][n] = message.plan
+            self.avoid[message.k][n] = message.avoid
+            self.clearance[message.k][n] = message.clearance
             self.rejected_by_robot[subject] = message.rejected
             self.leader_sources[subject][message.k] = message.leader_plan
             marks = self.cpu_s[subject]
@@ -132,6 +136,7 @@ class BusRecord:
         record = RunRecord(robot_ids=self.ids, poses=self.poses[:ran + 1], inputs=self.applied[:ran])
         record.modes, record.costs, record.solve_ms = self.modes[:ran], self.costs[:ran], self.solve_ms[:ran]
         record.plans = self.plans[:ran]
+        record.avoid, record.clearance = self.avoid[:ran], self.clearance[:ran]
         if self.started_at is not None:
             record.wall_time = (self.finished_at or self.progress_at or self.started_at) - self.started_at
         return record

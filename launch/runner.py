@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents.avoidance import Neighbour, in_range
 from agents.plans import initial_plan
 from agents.types import Decision, Observation
 from launch.controllers import build_controller
@@ -33,6 +34,8 @@ class RunRecord:
     costs: list[list[float | None]] = field(default_factory=list)
     solve_ms: list[list[float | None]] = field(default_factory=list)
     plans: list[list[np.ndarray | None]] = field(default_factory=list)  # [k][n]: u_hat(.; k+1), transmitted at k
+    avoid: list[list[str]] = field(default_factory=list)  # [k][n]: Decision.avoid
+    clearance: list[list[float | None]] = field(default_factory=list)  # [k][n]: Decision.clearance
     wall_time: float = 0.0
 
     @property
@@ -45,15 +48,40 @@ class RunRecord:
         self.costs.append([d.cost for d in decisions])
         self.solve_ms.append([d.solve_ms for d in decisions])
         self.plans.append([d.plan for d in decisions])
+        self.avoid.append([d.avoid for d in decisions])
+        self.clearance.append([d.clearance for d in decisions])
 
 
 def observe(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: dict) -> Observation:
     """Robot robot_id's observation at step k, from step-k poses and the plans sent at k-1."""
     leader = scenario.graph.leader_of(robot_id)
+    near = neighbours(scenario, robot_id, k, poses, plans)
     if leader is None:
-        return Observation(k=k, pose=poses[robot_id])
-    plan = plans[leader] if k > 0 else initial_plan(scenario.plan_length(leader))
-    return Observation(k=k, pose=poses[robot_id], leader_pose=poses[leader], leader_plan=plan)
+        return Observation(k=k, pose=poses[robot_id], neighbours=near)
+    return Observation(k=k, pose=poses[robot_id], leader_pose=poses[leader], leader_plan=sent_plan(scenario, leader, k, plans),
+                       neighbours=near)
+
+
+def sent_plan(scenario: Scenario, robot_id: str, k: int, plans: dict):
+    """u_hat(.; k) of robot_id: the plan it sent during k-1, the Algorithm's zeros at k = 0."""
+    return plans[robot_id] if k > 0 else initial_plan(scenario.plan_length(robot_id))
+
+
+def neighbours(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: dict) -> tuple[Neighbour, ...]:
+    """With avoidance: every robot within robot_id's sensing range at step k, nearest first, with
+    the plan it sent at k-1 if robot_id gives way to it, else standing (Scenario.gives_way_to)."""
+    avoid = scenario.robot(robot_id).avoid
+    if avoid is None:
+        return ()
+    ahead = set(scenario.gives_way_to(robot_id))
+    return tuple(Neighbour(n, poses[n], sent_plan(scenario, n, k, plans) if n in ahead else standing(scenario, n),
+                           scenario.robot(n).safety_radius)
+                 for n in in_range(poses[robot_id], poses, avoid.range, exclude=robot_id))
+
+
+def standing(scenario: Scenario, robot_id: str):
+    """The plan a robot ranked after the avoiding one is given: none (zeros: it stands where it is measured)."""
+    return initial_plan(scenario.plan_length(robot_id))
 
 
 def run_in_process(scenario: Scenario, *, progress=None, inspect=None) -> RunRecord:

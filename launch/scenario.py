@@ -24,15 +24,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import dataclasses
+import functools
+
+from agents.avoidance import AvoidParams
 from agents.formation import Edge, FormationError, FormationGraph, SetPoint
 from agents.mpc import MPCParams
 from agents.robust import RobustParams
 from agents.sbc import SBCParams
 from agents.script import Segment
 from agents.types import InputBounds
+from agents.waypoints import Route
 from protocol.keys import NAME
 
-CONTROLLERS = ("script", "mpc", "dual-mode", "robust", "sbc")
+CONTROLLERS = ("script", "waypoints", "mpc", "dual-mode", "robust", "sbc")
+ROOT_CONTROLLERS = ("script", "waypoints")
 TERMINAL_LAWS = ("robust", "sbc")
 
 
@@ -58,6 +64,12 @@ class RobotConfig:
     robust: RobustParams | None
     sbc: SBCParams | None
     safety_radius: float = 3.0  # the robot's safety circle (two robots keep the sum of theirs apart)
+    route: Route | None = None  # a waypoint root's path (controller "waypoints")
+
+    @property
+    def avoid(self) -> AvoidParams | None:
+        """Collision avoidance of this robot's MPC ([safety] avoid = true); None: it avoids nothing."""
+        return None if self.mpc is None else self.mpc.avoid
 
 
 SAFETY_RADIUS = 3.0  # default: the size robots are drawn at (world/recording.py); the paper gives no units
@@ -118,6 +130,7 @@ class Supervision:
     rejoin_within: float = 5.0  # s: real time, how long an agent that lost sight of the world waits for it to come back
 
 
+LEAD_STEPS = 3  # see Scenario.sensing_reach
 PIECES = ("world", "recorder")  # what a placement may name besides robot ids
 
 
@@ -153,6 +166,38 @@ class Scenario:
             return robot.mpc.horizon
         needs = [self.robot(f).mpc.horizon for f in self.graph.followers_of(robot_id) if self.robot(f).mpc]
         return max(needs, default=1)
+
+    def gives_way_to(self, robot_id: str) -> tuple[str, ...]:
+        """The robots ranked before robot_id: it avoids their predicted paths (their transmitted
+        plans rolled out); the robots ranked after it it avoids only as they stand (their
+        measured pose, no plan), because they give way to it. Rank: depth in the formation graph
+        (roots first), then the order of [[robots]]. Why: when two robots avoid each other's
+        last plans, both swerve at once and neither prediction holds (two leaders reaching a
+        crossing together swerve alike and still meet: measured 4.50 apart with a safety
+        distance of 6); when only the later-ranked one plans round the other's path, the path
+        it avoids is the one that robot drives (prioritised planning), and the earlier-ranked
+        one still does not run into a robot in its way."""
+        return self._ranked[: self._ranked.index(robot_id)]
+
+    @functools.cached_property
+    def _ranked(self) -> tuple[str, ...]:
+        def depth(rid):
+            leader = self.robot(rid).leader
+            return 0 if leader is None else 1 + depth(leader)
+        order = {r.id: n for n, r in enumerate(self.robots)}
+        return tuple(sorted(order, key=lambda rid: (depth(rid), order[rid])))
+
+    def sensing_reach(self, robot_id: str) -> float | None:
+        """How far the world measures other robots for robot_id (its Pose's `measured`): the
+        sensing range plus LEAD_STEPS steps of two robots closing at the fleet's top speed, so
+        that its agent subscribes to a robot's plans before that robot comes within range.
+        None: the robot avoids nothing (it is sent its leader's pose only)."""
+        avoid = self.robot(robot_id).avoid
+        if avoid is None:
+            return None
+        speeds = [max(abs(r.limits.v_min), abs(r.limits.v_max)) for r in self.robots if r.limits is not None]
+        speeds += [abs(seg.v) for r in self.robots for seg in r.script] + [r.route.speed for r in self.robots if r.route]
+        return avoid.range + LEAD_STEPS * 2 * max(speeds, default=0.0) * self.dt
 
     def slot_poses(self) -> dict[str, tuple[float, float, float]]:
         """Each robot's pose on the nominal start: roots as given, each follower at its set point
@@ -257,10 +302,11 @@ INVARIANCE_STEPS = 10  # default M of [mpc] invariance_steps (agents/mpc.py)
 _MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "invariance_steps")
 _ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 _SBC_KEYS = ("k1", "k2", "d")
-_SAFETY_KEYS = ("radius",)
+_SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty")
 _SECTION_KEYS = {"limits": _LIMITS_KEYS, "mpc": _MPC_KEYS, "robust": _ROBUST_KEYS, "sbc": _SBC_KEYS, "safety": _SAFETY_KEYS}
-_ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "limits", "mpc", "robust", "sbc",
-               "safety")
+_ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
+               "limits", "mpc", "robust", "sbc", "safety")
+ROUTE_GAP = 10.0  # default gap of a waypoint root behind its virtual target
 
 
 def _interval(value: Any, field: str) -> tuple[float, float]:
@@ -379,12 +425,22 @@ def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
         field, _, message = str(error).partition(": ")
         raise ScenarioError(field, message) from None
 
-    if controller == "script":
+    for key in ("waypoints", "speed", "gap"):
+        if key in table and controller != "waypoints":
+            raise ScenarioError(f"{where}.{key}", f"only a waypoint root has {key} (controller is {controller!r})")
+    route = None
+    if controller in ROOT_CONTROLLERS:
         if leader is not None:
-            raise ScenarioError(f"{where}.leader", "a scripted robot is a root: it has no leader")
+            raise ScenarioError(f"{where}.leader", f"a {controller} robot is a root: it has no leader")
+        script = ()
+    if controller == "script":
         if "script" not in table:
             raise ScenarioError(f"{where}.script", "missing (controller = \"script\" needs segments [v, w, duration])")
         script = _script(table["script"], f"{where}.script", limits)
+    elif controller == "waypoints":
+        if "script" in table:
+            raise ScenarioError(f"{where}.script", "a waypoint root has waypoints, not a script")
+        route = _route(table, where, limits)
     else:
         if "script" in table:
             raise ScenarioError(f"{where}.script", f"only a scripted robot has a script (controller is {controller!r})")
@@ -395,7 +451,7 @@ def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
         script = ()
 
     mpc = terminal = None
-    if controller in ("mpc", "dual-mode"):
+    if controller in ("mpc", "dual-mode", "waypoints"):
         mpc, terminal = _mpc(defaults, table, where, dual=controller == "dual-mode", limits=limits)
     law = terminal if controller == "dual-mode" else controller
     robust = _robust(defaults, table, where) if law == "robust" else None
@@ -403,10 +459,39 @@ def _robot(raw: Any, index: int, defaults: dict) -> RobotConfig:
     safety, names = _merged(defaults, table, "safety", where)
     radius, field = _get(safety, names, "radius", f"{where}.safety", SAFETY_RADIUS)
     radius = _positive(_number(radius, field), field)
+    avoid = _avoid(safety, names, f"{where}.safety")
+    if avoid is not None and mpc is not None:  # only an MPC can avoid; the others are avoided
+        mpc = dataclasses.replace(mpc, avoid=avoid)
     return RobotConfig(
         id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
-        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, safety_radius=radius,
+        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, safety_radius=radius, route=route,
     )
+
+
+def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | None:
+    on, name = _get(safety, names, "avoid", field, False)
+    if not isinstance(on, bool):
+        raise ScenarioError(name, f"must be true or false, got {_describe(on)}")
+    if not on:
+        return None
+    reach = _positive(_number(*_get(safety, names, "range", field)), names.get("range", f"{field}.range"))
+    margin = _number(*_get(safety, names, "margin", field, 1.0))
+    if margin < 0:
+        raise ScenarioError(names.get("margin", f"{field}.margin"), f"must be >= 0, got {margin}")
+    penalty = _positive(_number(*_get(safety, names, "penalty", field, 1e5)), names.get("penalty", f"{field}.penalty"))
+    return AvoidParams(range=reach, margin=margin, penalty=penalty)
+
+
+def _route(table: dict, where: str, limits: InputBounds | None) -> Route:
+    raw = _require(table, "waypoints", f"{where}.waypoints")
+    if not isinstance(raw, list) or not raw:
+        raise ScenarioError(f"{where}.waypoints", f"must be a non-empty list of [x, y], got {_describe(raw)}")
+    points = tuple(tuple(_vector(p, f"{where}.waypoints[{i}]", 2)) for i, p in enumerate(raw))
+    speed = _positive(_number(_require(table, "speed", f"{where}.speed"), f"{where}.speed"), f"{where}.speed")
+    if limits is not None and not limits.v_min <= speed <= limits.v_max:
+        raise ScenarioError(f"{where}.speed", f"{speed} is outside the robot's limits.v [{limits.v_min}, {limits.v_max}]")
+    gap = _positive(_number(table.get("gap", ROUTE_GAP), f"{where}.gap"), f"{where}.gap")
+    return Route(waypoints=points, speed=speed, gap=gap)
 
 
 def parse(raw: dict) -> Scenario:
@@ -436,8 +521,9 @@ def parse(raw: dict) -> Scenario:
     except FormationError as error:
         raise ScenarioError("robots", str(error)) from None
     for root in graph.roots:
-        if robot_by_id(robots, root).controller != "script":
-            raise ScenarioError(f"robots.{root}.controller", f"the root robot {root!r} must be scripted, got {robot_by_id(robots, root).controller!r}")
+        if robot_by_id(robots, root).controller not in ROOT_CONTROLLERS:
+            raise ScenarioError(f"robots.{root}.controller",
+                                f"the root robot {root!r} must be scripted or follow waypoints, got {robot_by_id(robots, root).controller!r}")
     ids = {r.id for r in robots}
     scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph,
                         faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})),

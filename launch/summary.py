@@ -64,6 +64,7 @@ class LemmaStep:
     j_next: float  # J*(k+1)
     decrease: float  # L(x_e(k+1), u*(k; k))
     leader_kept_plan: bool  # the Lemma's perfect model, for the leader's part
+    avoiding: bool = False  # a distance constraint bound (or was relaxed) at k or k+1: not the paper's problem
 
     @property
     def excess(self) -> float:
@@ -86,8 +87,9 @@ def lemma_steps(scenario: Scenario, record: RunRecord, robot_id: str) -> list[Le
         if record.modes[k][j] != "mpc" or record.modes[k + 1][j] != "mpc":
             continue
         x_next = cartesian_error(record.poses[k + 1, i], record.poses[k + 1, j], robot.setpoint.cartesian)
+        avoiding = bool(record.avoid) and any(record.avoid[s][j] in ("active", "relaxed") for s in (k, k + 1))
         steps.append(LemmaStep(k, record.costs[k][j], record.costs[k + 1][j],
-                               float(stage_cost(x_next, record.inputs[k, j], robot.mpc)), leader_kept_plan(record, i, k)))
+                               float(stage_cost(x_next, record.inputs[k, j], robot.mpc)), leader_kept_plan(record, i, k), avoiding))
     return steps
 
 
@@ -97,7 +99,8 @@ def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> dict
     plan the follower predicted with from k to k+1 (`leader_kept_plan`; a scripted leader keeps
     it except where its script changes within the horizon). {"checked", "violations",
     "worst_excess"} where it held, and the same under "leader_changed_plan" where it did not
-    (reported, not a failure of the method)."""
+    (reported, not a failure of the method), and under "avoiding" the steps where a distance
+    constraint bound at k or k+1 (the problem is then not the paper's: no decrease is claimed)."""
     steps = lemma_steps(scenario, record, robot_id)
     if steps is None:
         return None
@@ -106,8 +109,18 @@ def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> dict
         return {"checked": len(subset), "violations": sum(s.excess > s.tol for s in subset),
                 "worst_excess": max((float(s.excess) for s in subset), default=None)}
 
-    return {**counts([s for s in steps if s.leader_kept_plan]),
-            "leader_changed_plan": counts([s for s in steps if not s.leader_kept_plan])}
+    return {**counts([s for s in steps if s.leader_kept_plan and not s.avoiding]),
+            "leader_changed_plan": counts([s for s in steps if not s.leader_kept_plan and not s.avoiding]),
+            "avoiding": counts([s for s in steps if s.avoiding])}
+
+
+def avoidance_summary(record: RunRecord, j: int) -> dict:
+    """Steps by Decision.avoid, and the smallest predicted clearance of the plans applied."""
+    steps: dict[str, int] = {}
+    for step in record.avoid:
+        steps[step[j]] = steps.get(step[j], 0) + 1
+    clear = [step[j] for step in record.clearance if step[j] is not None]
+    return {"steps": steps, "min_clearance": min(clear, default=None)}
 
 
 def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int) -> dict:
@@ -117,8 +130,11 @@ def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int) -> 
 
 
 def segment_end_steps(scenario: Scenario, steps: int | None = None) -> list[int]:
-    """The steps at which the root's script segments end, within the first `steps` (default K)."""
+    """The steps at which the root's script segments end, within the first `steps` (default K);
+    none for a waypoint root."""
     root = scenario.robot(scenario.graph.roots[0])
+    if root.controller != "script":
+        return []
     script = build_controller(scenario, root.id)
     last = scenario.steps if steps is None else steps
     return [k for k in script.segment_end_steps if k <= last]
@@ -153,6 +169,8 @@ def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
         "lyapunov_checked": None if lyap is None else lyap["checked"],
         "lyapunov_worst_excess": None if lyap is None else lyap["worst_excess"],
         "lyapunov_leader_changed_plan": None if lyap is None else lyap["leader_changed_plan"],
+        "lyapunov_avoiding": None if lyap is None else lyap["avoiding"],
+        "avoidance": avoidance_summary(record, j) if robot.avoid is not None else None,
         "solve_ms": _stats(solve),
         "cmd_sha256": cmd_sha256(inputs),
     }
@@ -216,6 +234,11 @@ def format_summary(summary: dict) -> str:
         solve = f"{r['solve_ms']['median']:.3f}/{r['solve_ms']['p99']:.3f}" if r["solve_ms"] else "-"
         lyap = "-" if r["lyapunov_violations"] is None else f"{r['lyapunov_violations']}/{r['lyapunov_checked']}"
         modes = ", ".join(f"{m} {n}" for m, n in sorted(r["mode_steps"].items()))
+        if (avoid := r.get("avoidance")) is not None:
+            busy = {w: n for w, n in avoid["steps"].items() if w in ("active", "relaxed")}
+            modes += "; avoiding " + (", ".join(f"{w} {n}" for w, n in sorted(busy.items())) or "never")
+            if busy.get("relaxed"):
+                modes += f" (worst {avoid['min_clearance']:.2f})"
         lines.append(
             f"{rid:>6} {r['leader'] or '-':>6} {r['controller']:>16} {errors}  {str(r['first_terminal_step'] if r['first_terminal_step'] is not None else '-'):>9}"
             f" {str(r['input_bound_violations'] if r['input_bound_violations'] is not None else '-'):>6} {lyap:>7} {solve:>17}  {modes}"

@@ -166,17 +166,28 @@ class Tap:
 
     def __init__(self, rejections: Rejections):
         self._rejections = rejections
-        self._subscribers = []
+        self._subscribers: dict[str, object] = {}
 
     def subscribe(self, session: zenoh.Session, key: str) -> None:
-        self._subscribers.append(session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.CAPACITY)))
+        if key not in self._subscribers:
+            self._subscribers[key] = session.declare_subscriber(key, zenoh.handlers.FifoChannel(self.CAPACITY))
+
+    def unsubscribe(self, key: str) -> None:
+        """Undeclare the subscription to `key` (what it received and nobody drained is dropped)."""
+        subscriber = self._subscribers.pop(key, None)
+        if subscriber is not None:
+            subscriber.undeclare()
+
+    @property
+    def keys(self) -> frozenset[str]:
+        return frozenset(self._subscribers)
 
     def drain(self, limit: int = 100_000):
         """Everything received so far: (key, payload bytes, router time ns) in arrival order per
         subscription. The time is the router's clock when it took the message in (Zenoh routers
         stamp what they forward), or now if the sample has no stamp. Oversized payloads are
         counted as rejected ("size") and skipped, never copied."""
-        for subscriber in self._subscribers:
+        for subscriber in list(self._subscribers.values()):
             for _ in range(limit):
                 sample = subscriber.try_recv()
                 if sample is None:

@@ -34,13 +34,14 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 MAX_PAYLOAD = 64 * 1024  # bytes; the largest real message (the poses of 64 robots) is under 2 KiB
 MAX_STEP = 10**9
 MAX_ENTRIES = 4096  # entries of a map (robots of a run); the payload limit bounds it too
 REASONS = ("size", "msgpack", "structure", "schema", "type", "fields", "value", "finite", "shape", "sender", "step", "stale")
 MODES = ("script", "feedback", "mpc", "terminal", "relaxed", "fallback", "singular")
 LEADER_PLAN = ("received", "zeros", "shifted", "lost", "none")
+AVOID = ("off", "clear", "active", "relaxed")  # agents/dualmode.py
 CLOCK_PHASES = ("start", "done", "abort")
 ERROR_KEYS = ("dx", "dy", "dtheta", "l", "eta")
 WORLD = "world"
@@ -67,7 +68,8 @@ class Pose(Message):
     """World -> robot j, on world/pose/<j>, at the start of step k: its true pose q_j(k), the
     poses of the robots j measures (`measured`: its leader's q_i(k), the Algorithm's step 1a
     "measure or receive"; empty for a root) and u_applied, the command the world integrated
-    over [t_{k-1}, t_k) (None at k = 0)."""
+    over [t_{k-1}, t_k) (None at k = 0). With collision avoidance, `measured` also holds every
+    other robot within j's sensing reach (launch/scenario.py: Scenario.sensing_reach)."""
 
     TYPE: ClassVar[str] = "pose"
     robot: str
@@ -96,7 +98,9 @@ class Decision(Message):
     what j did. leader_plan: "received", "zeros" (k = 0), "shifted" (missing or late: the last
     one shifted), "lost" (shifted for more than H steps: degraded mode), "none" (root).
     step_ms: the controller's wall time this step; cpu_s: the process's CPU time so far;
-    rejected: bad messages this robot has dropped so far, by reason."""
+    rejected: bad messages this robot has dropped so far, by reason. avoid, clearance: collision
+    avoidance (agents/dualmode.py: "off", "clear", "active", "relaxed"; the smallest predicted
+    distance minus the required one); near: the robots in its avoidance slots, nearest first."""
 
     TYPE: ClassVar[str] = "decision"
     u: tuple[float, float]
@@ -110,6 +114,9 @@ class Decision(Message):
     step_ms: float
     cpu_s: float
     rejected: dict[str, int]
+    avoid: str = "off"
+    clearance: float | None = None
+    near: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,7 +182,8 @@ def encode(message: Message) -> bytes:
                     solve_ms=None if message.solve_ms is None else float(message.solve_ms), status=message.status,
                     errors=None if message.errors is None else {k: float(message.errors[k]) for k in ERROR_KEYS},
                     leader_plan=message.leader_plan, step_ms=float(message.step_ms), cpu_s=float(message.cpu_s),
-                    rejected=dict(message.rejected))
+                    rejected=dict(message.rejected), avoid=message.avoid,
+                    clearance=None if message.clearance is None else float(message.clearance), near=list(message.near))
     elif isinstance(message, Clock):
         body.update(phase=message.phase, steps=message.steps, late=dict(message.late), missing=dict(message.missing),
                     rejected=dict(message.rejected), lost=dict(message.lost), rejoined=dict(message.rejoined), detail=message.detail)
@@ -245,6 +253,12 @@ def _counts(value, name: str) -> dict[str, int]:
     return {_str(k, f"{name} key", limit=64): _int(v, f"{name}[{k}]") for k, v in value.items()}
 
 
+def _names(value, name: str) -> tuple[str, ...]:
+    if type(value) is not list or len(value) > MAX_ENTRIES:
+        raise MessageError("value", f"{name} must be a list of at most {MAX_ENTRIES} names")
+    return tuple(_str(x, f"{name}[{i}]", limit=64) for i, x in enumerate(value))
+
+
 def _errors(value, name: str) -> dict[str, float] | None:
     if value is None:
         return None
@@ -271,7 +285,7 @@ _KEYS = {
     "pose": frozenset((*_COMMON, "robot", "pose", "u_applied", "measured")),
     "poses": frozenset((*_COMMON, "poses", "applied", "cmd_latency_ms")),
     "decision": frozenset((*_COMMON, "u", "plan", "mode", "cost", "solve_ms", "status", "errors", "leader_plan", "step_ms",
-                           "cpu_s", "rejected")),
+                           "cpu_s", "rejected", "avoid", "clearance", "near")),
     "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "rejoined", "detail")),
 }
 
@@ -317,7 +331,8 @@ def _decision(body: dict, subject: str, rows) -> Decision:
         solve_ms=_opt_float(body["solve_ms"], "solve_ms"), status=_str(body["status"], "status"),
         errors=_errors(body["errors"], "errors"), leader_plan=_str(body["leader_plan"], "leader_plan", LEADER_PLAN),
         step_ms=_float(body["step_ms"], "step_ms"), cpu_s=_float(body["cpu_s"], "cpu_s"),
-        rejected=_counts(body["rejected"], "rejected"),
+        rejected=_counts(body["rejected"], "rejected"), avoid=_str(body["avoid"], "avoid", AVOID),
+        clearance=_opt_float(body["clearance"], "clearance"), near=_names(body["near"], "near"),
     )
 
 

@@ -49,8 +49,8 @@ class FailingOCP:
     def __init__(self, real, *, raises=False):
         self.real, self.raises = real, raises
 
-    def parameters(self, q_j, q_i, leader_plan):
-        return self.real.parameters(q_j, q_i, leader_plan)
+    def parameters(self, q_j, q_i, leader_plan, slots=None):
+        return self.real.parameters(q_j, q_i, leader_plan, slots)
 
     def evaluate(self, plan, p):
         return self.real.evaluate(plan, p)
@@ -58,7 +58,7 @@ class FailingOCP:
     def solve(self, *, p, guess):
         if self.raises:
             raise RuntimeError("Error in Function::call for 'solver'")
-        return OCPResult(np.full((6, 2), np.nan), np.nan, np.nan, False, "qp_failed", 0.1, 1)
+        return OCPResult(np.full((6, 2), np.nan), np.nan, np.nan, np.nan, False, "qp_failed", 0.1, 1)
 
 
 @pytest.mark.parametrize("raises", [False, True])

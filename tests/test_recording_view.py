@@ -13,7 +13,7 @@ from launch.supervisor import free_port
 from launch.scenario import load
 from viewer_helpers import CHROMIUM, screenshots
 from world.palette import robot_colours
-from world.recording import PLOTS, blueprint
+from world.recording import AVOID_PLOT, PLOTS, blueprint
 
 pytestmark = pytest.mark.fleet
 
@@ -34,7 +34,10 @@ def test_the_blueprint_opens_on_sim_time_with_one_plot_per_quantity():
     names = [str(v.name) for v in views]
     assert "formation in the root's frame" in names and "world" in names and "events" in names
     assert all(name in names for name, _ in PLOTS)
-    assert len(PLOTS) == 9  # position and heading error, l, eta, v, w, J*, solve time, latency
+    assert len(PLOTS) == 10  # position and heading error, l, eta, v, w, J*, solve time, latency, separation
+    assert AVOID_PLOT[0] not in names  # nothing avoids in the chain
+    avoiding = [str(v.name) for v in _views(blueprint(load(scenario_path("crossing-formations"))).root_container)]
+    assert AVOID_PLOT[0] in avoiding
 
 
 def colour_pixels(png: bytes, colours: np.ndarray, tolerance: int = 12) -> list[int]:

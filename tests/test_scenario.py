@@ -90,7 +90,19 @@ BAD = {
     "unknown restart policy": (lambda r: r.update(supervision={"restart": "always"}), "supervision.restart"),
     "script outside U": (lambda r: _robot(r, "1").update(script=[[60.0, 0.0, 5.0]]), "robots.1.script[0]"),
     "safety radius <= 0": (lambda r: _robot(r, "3").update(safety={"radius": 0.0}), "robots.3.safety.radius"),
-    "unknown safety key": (lambda r: r["defaults"].update(safety={"range": 5.0}), "defaults.safety.range"),
+    "unknown safety key": (lambda r: r["defaults"].update(safety={"sensing": 5.0}), "defaults.safety.sensing"),
+    "avoid not a boolean": (lambda r: r["defaults"].update(safety={"avoid": "yes", "range": 50.0}), "defaults.safety.avoid"),
+    "avoid without a range": (lambda r: _robot(r, "3").update(safety={"avoid": True}), "robots.3.safety.range"),
+    "sensing range <= 0": (lambda r: r["defaults"].update(safety={"avoid": True, "range": 0.0}), "defaults.safety.range"),
+    "safety margin < 0": (lambda r: r["defaults"].update(safety={"avoid": True, "range": 50.0, "margin": -1.0}), "defaults.safety.margin"),
+    "waypoints on a follower": (lambda r: _robot(r, "3").update(waypoints=[[0.0, 0.0]]), "robots.3.waypoints"),
+    "waypoint root without speed": (lambda r: _robot(r, "1").update(controller="waypoints", waypoints=[[100.0, 0.0]], script=None) or
+                                    _robot(r, "1").pop("script"), "robots.1.speed"),
+    "waypoint speed outside U": (lambda r: _robot(r, "1").update(controller="waypoints", waypoints=[[100.0, 0.0]], speed=80.0) or
+                                 _robot(r, "1").pop("script"), "robots.1.speed"),
+    "waypoint not a point": (lambda r: _robot(r, "1").update(controller="waypoints", waypoints=[[100.0]], speed=30.0) or
+                             _robot(r, "1").pop("script"), "robots.1.waypoints[0]"),
+    "a waypoint robot with a leader": (lambda r: _robot(r, "3").update(controller="waypoints"), "robots.3.leader"),
     "obstacle radius <= 0": (lambda r: r.update(obstacles=[{"center": [0.0, 0.0], "radius": -1.0}]), "obstacles[0].radius"),
     "obstacle center short": (lambda r: r.update(obstacles=[{"center": [0.0], "radius": 1.0}]), "obstacles[0].center"),
     "unknown obstacle key": (lambda r: r.update(obstacles=[{"center": [0.0, 0.0], "radius": 1.0, "height": 2.0}]), "obstacles[0].height"),

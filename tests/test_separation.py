@@ -1,6 +1,7 @@
 """Separation: the summary's distances between robots and to obstacles, and the steps closer
-than the safety distance (the sum of the safety radii). crossing-formations is the positive
-control for any avoidance: without it, its two formations drive through each other."""
+than the safety distance (the sum of the safety radii). crossing-formations with avoidance off is
+the positive control: its two formations drive through each other (tests/test_avoidance.py has
+the runs with avoidance on)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ from launch.runner import RunRecord
 from launch.scenario import parse
 from launch.summary import separation
 
+OFF = "defaults.safety.avoid=false"
+
 
 def test_two_formations_that_cross_come_closer_than_the_safety_distance():
-    _, _, summary = reference_run("crossing-formations")
+    _, _, summary = reference_run("crossing-formations", (OFF,))
     pairs = {tuple(p["between"]): p for p in summary["unsafe_pairs"]}
     assert ("robot a1", "robot b1") in pairs, summary["unsafe_pairs"]
     assert all(p["min_distance"] < p["safety_distance"] == 6.0 for p in pairs.values())
@@ -47,9 +50,9 @@ def test_the_crossing_distributed_in_lockstep_reports_the_same_unsafe_pairs_and_
     from launch.supervisor import free_port
 
     wider = "robots.b2.safety.radius=4.5"  # one robot's larger circle: its pairs keep 7.5 apart, and its ring is drawn so
-    result = run_fleet(tmp_path, "crossing-formations", "--set", wider)
+    result = run_fleet(tmp_path, "crossing-formations", "--set", wider, "--set", OFF)
     assert result.returncode == 0, result.stderr[-3000:]
-    _, _, reference = reference_run("crossing-formations", (wider,))
+    _, _, reference = reference_run("crossing-formations", (wider, OFF))
     summary = summary_of(tmp_path)
     assert summary["unsafe_pairs"] == reference["unsafe_pairs"] and summary["unsafe_pairs"]
     b2 = next(p for p in summary["unsafe_pairs"] if "robot b2" in p["between"])

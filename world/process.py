@@ -1,7 +1,8 @@
 """`fleet world`: the plant. It owns the true poses, integrates (1) for every robot with
 world.model.step_poses, is the only publisher of poses, and never runs a controller. It is
 also the robots' sensor: robot j's Pose carries the pose of its leader, measured at the same
-instant as its own (the Algorithm's step 1a "measure or receive").
+instant as its own (the Algorithm's step 1a "measure or receive"), and, for a robot that avoids
+collisions, the poses of the other robots within its sensing reach.
 
 Lockstep (default): publish q(k) for every robot, wait for every robot's Decision(k),
 integrate one dt with their commands u(k), repeat. Deterministic: a lockstep run reproduces
@@ -50,6 +51,9 @@ class World:
         self.ids = tuple(r.id for r in scenario.robots)
         self.leaders = {r.id: r.leader for r in scenario.robots}
         self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
+        # collision avoidance: per robot that avoids, (its reach, the indices of the other robots)
+        self.sensing = {rid: (reach, np.array([m for m in range(len(self.ids)) if m != n], dtype=np.int64))
+                        for n, rid in enumerate(self.ids) if (reach := scenario.sensing_reach(rid)) is not None}
         self.expect = expect  # other roles to wait for before step 0, e.g. ("recorder",)
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)  # liveliness; and the decisions in lockstep
@@ -109,8 +113,12 @@ class World:
         for n, rid in enumerate(self.ids):
             u = None if applied is None else (float(applied[n, 0]), float(applied[n, 1]))
             leader = self.leaders[rid]
-            message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=q[rid], u_applied=u,
-                           measured={leader: q[leader]} if leader else {})
+            measured = {leader: q[leader]} if leader else {}
+            if rid in self.sensing:
+                reach, others = self.sensing[rid]
+                near = others[np.hypot(*(poses[others, :2] - poses[n, :2]).T) <= reach] if len(others) else others
+                measured.update((self.ids[m], q[self.ids[m]]) for m in near)
+            message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=q[rid], u_applied=u, measured=measured)
             self._pose_pub[rid].put(encode(message))
         self._poses_pub.put(encode(Poses(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), poses=poses, applied=applied,
                                          cmd_latency_ms=self._latency_ms)))

@@ -59,7 +59,10 @@ PLOTS = (  # (view name, entities): one plot per quantity
     ("J* (cost of the applied plan)", ("mpc/cost",)),
     ("solve time (ms)", ("mpc/solve_ms",)),
     ("command latency (ms)", ("bus/latency_ms",)),
+    ("separation minus safety distance (< 0: too close)", ("safety/separation",)),
 )
+AVOID_PLOT = ("avoidance: predicted clearance of the plan", ("avoid/clearance",))  # when a robot avoids
+AVOID_COLOURS = {"active": (255, 170, 0), "relaxed": (230, 20, 20)}  # a robot's ring while it gives way / intrudes
 
 
 def nominal_slots(scenario: Scenario) -> np.ndarray:
@@ -82,9 +85,10 @@ def blueprint(scenario: Scenario) -> rrb.Blueprint:
     root = slots[scenario.robots.index(scenario.robot(scenario.graph.roots[0]))]
     starts = np.array([r.pose[:2] for r in scenario.robots])
     # one legend (the first plot's): every plot and the map share the robots' colours
-    legends = [rrb.PlotLegend("RightTop", visible=n == 0 and len(scenario.robots) <= LEGEND_MAX) for n in range(len(PLOTS))]
+    shown = PLOTS + ((AVOID_PLOT,) if any(r.avoid for r in scenario.robots) else ())
+    legends = [rrb.PlotLegend("RightTop", visible=n == 0 and len(scenario.robots) <= LEGEND_MAX) for n in range(len(shown))]
     plots = [rrb.TimeSeriesView(origin="/", contents=[f"/{e}" for e in entities], name=name, plot_legend=legend)
-             for (name, entities), legend in zip(PLOTS, legends)]
+             for (name, entities), legend in zip(shown, legends)]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -109,7 +113,7 @@ class Recording:
 
     SERIES = ("errors/position", "errors/heading", "formation/l", "formation/eta", "formation/l_setpoint",
               "formation/eta_setpoint", "inputs/v", "inputs/w", "inputs/v_limits", "inputs/w_limits", "mpc/cost",
-              "mpc/solve_ms", "bus/latency_ms")
+              "mpc/solve_ms", "bus/latency_ms", "safety/separation", "avoid/clearance")
 
     def __init__(self, scenario: Scenario, path: str, recording_id: str):
         self.scenario = scenario
@@ -127,6 +131,9 @@ class Recording:
             (min(b.v_min for b in limited), max(b.v_max for b in limited)), (min(b.w_min for b in limited), max(b.w_max for b in limited)))
         self.horizon = max(scenario.plan_length(rid) for rid in self.ids) + 1  # cmd, then the plan
         self.rings = np.repeat([[r.safety_radius] for r in robots], 2, axis=1)  # (N, 2): each robot's safety circle
+        self._radius = np.array([r.safety_radius for r in robots])
+        self._obstacles = np.array([(*o.center, o.radius) for o in scenario.obstacles]).reshape(-1, 3)
+        self._avoid = ["clear"] * len(self.ids)
         self._modes: list = [None] * len(self.ids)
         self._entered: set[int] = set()
         self._rejected = [0] * len(self.ids)
@@ -206,7 +213,8 @@ class Recording:
         scalar = lambda values: np.array(values, dtype=np.float64)  # noqa: E731
         self._rows.append({
             "t": t, "wall_ns": wall_ns, "positions": poses[:, :2].copy(), "headings": heading(poses[:, 2]),
-            "mode_colours": np.array([MODE_COLOURS.get(m, MODE_COLOURS[None]) for m in modes], dtype=np.uint8),
+            "mode_colours": np.array([AVOID_COLOURS.get(getattr(d, "avoid", None)) or MODE_COLOURS.get(m, MODE_COLOURS[None])
+                                      for m, d in zip(modes, decisions)], dtype=np.uint8),
             "predicted": predicted[have], "edges": np.stack([leader[:, :2], poses[self.followers, :2]], axis=1), "slots": slots,
             "frame_positions": frame(poses[:, :2]), "frame_headings": heading(poses[:, 2] - poses[self.root, 2]),
             "frame_predicted": frame(predicted[have].reshape(-1, 2)).reshape(-1, self.horizon + 1, 2), "frame_slots": frame(slots),
@@ -219,9 +227,22 @@ class Recording:
             "mpc/cost": scalar([nan if d is None or d.cost is None else d.cost for d in decisions]),
             "mpc/solve_ms": scalar([nan if d is None or d.solve_ms is None else d.solve_ms for d in decisions]),
             "bus/latency_ms": scalar([latency_ms.get(rid, nan) for rid in self.ids]),
+            "safety/separation": self._separation(poses),
+            "avoid/clearance": scalar([nan if d is None or d.clearance is None else d.clearance for d in decisions]),
         })
         if len(self._rows) >= BATCH or time.monotonic() - self._flushed_at >= FLUSH_S:
             self.flush()
+
+    def _separation(self, poses: np.ndarray) -> np.ndarray:
+        """Per robot: the distance to the nearest other robot or obstacle minus their safety distance."""
+        xy = poses[:, :2]
+        gap = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) - (self._radius[:, None] + self._radius[None, :])
+        np.fill_diagonal(gap, np.inf)
+        nearest = gap.min(axis=1) if len(xy) > 1 else np.full(len(xy), np.inf)
+        if len(self._obstacles):
+            to_obstacles = np.hypot(*(xy[:, None, :] - self._obstacles[None, :, :2]).transpose(2, 0, 1))
+            nearest = np.minimum(nearest, (to_obstacles - self._obstacles[None, :, 2] - self._radius[:, None]).min(axis=1))
+        return np.where(np.isfinite(nearest), nearest, np.nan)
 
     def _to_root_frame(self, poses: np.ndarray):
         x0, y0, theta = poses[self.root]
@@ -244,12 +265,29 @@ class Recording:
             if mode == "terminal" and j not in self._entered:
                 self._entered.add(j)
                 self.event(f"robot {rid} enters X_f", "INFO", t)
+            if decision is not None:
+                self._note_avoidance(t, j, decision)
             if decision is not None and decision.rejected:
                 total = sum(decision.rejected.values())
                 if total > self._rejected[j]:
                     self.event(f"robot {rid} rejected {total - self._rejected[j]} messages ({decision.rejected})", "WARN", t)
                     self._rejected[j] = total
             self._modes[j] = mode if decision is not None or self.scenario.robots[j].leader is None else None
+
+    def _note_avoidance(self, t: float, j: int, decision) -> None:
+        """Avoidance: a robot starts giving way (a distance constraint binds), its plan intrudes
+        (relaxed: a warning), or it is clear again."""
+        now = "active" if decision.avoid == "active" else "relaxed" if decision.avoid == "relaxed" else "clear"
+        before, self._avoid[j] = self._avoid[j], now
+        if now == before:
+            return
+        rid, near = self.ids[j], ", ".join(decision.near) or "obstacles"
+        if now == "relaxed":
+            self.event(f"robot {rid}: avoidance relaxed, its plan comes {-decision.clearance:.2f} too close (near {near})", "WARN", t)
+        elif now == "active":
+            self.event(f"robot {rid} gives way (near {near})", "INFO", t)
+        else:
+            self.event(f"robot {rid}: clear again", "INFO", t)
 
     def flush(self) -> None:
         rows, self._rows = self._rows, []

@@ -1,0 +1,140 @@
+"""Collision avoidance for the MPC: who is in range, and the distance constraints on the horizon.
+
+Robot j avoids every robot n and every obstacle o within its sensing range R at step k:
+
+    |p_j(k+m) - p_n(k+m)| >= r_j + r_n + margin      m = 1 .. H
+    |p_j(k+m) - c_o|      >= r_j + r_o + margin
+
+where p is a robot's position (the axle point of model (1)), r its safety radius, p_n(k+m)
+rolled out on the model from n's pose q_n(k) under n's transmitted plan u_hat_n(.; k) (exactly
+as a follower rolls out its leader), and c_o, r_o an obstacle's centre and radius. The leader
+is a neighbour like any other. The constraints are written on the distance itself (not its
+square), so the one slack s that softens all of them is in units of length, and the exact L1
+penalty rho s (agents/mpc.py) is the price of one unit of intrusion.
+
+The problem has a fixed number of slots (`neighbours`, `obstacles`): the nearest ones in range
+fill them, nearest first (ties by id, so every process fills them in the same order), the rest
+are parked far away with a zero distance, where their constraints cannot bind. One compiled
+problem serves every robot with the same H, Q, R, U and slot counts.
+
+Only positions at the sampling instants are constrained, as the summary checks them: at v = 50
+and dt = 0.2 a robot moves 10 per step, more than a safety distance of 6, so `margin` is what
+keeps the path between samples clear too (chosen: 1.0 by default; the paper gives no units).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+PARKED = 1e6  # where an empty slot's robot or obstacle sits: its constraint cannot bind
+
+
+@dataclass(frozen=True)
+class AvoidParams:
+    range: float  # sensing range R: robots and obstacles (their edge) nearer than this are avoided
+    neighbours: int = 4  # neighbour slots of the problem
+    obstacles: int = 4  # obstacle slots of the problem
+    penalty: float = 1e5  # rho of the exact L1 penalty on the one slack of all distance constraints
+    margin: float = 1.0  # added to the sum of the safety radii
+
+
+@dataclass(frozen=True)
+class Neighbour:
+    """A robot in range: its pose q_n(k), its plan u_hat_n(.; k) (H_n, 2) and safety radius."""
+
+    id: str
+    pose: np.ndarray
+    plan: np.ndarray
+    radius: float
+
+
+def in_range(position, others: dict[str, tuple], reach: float, exclude: str = "") -> list[str]:
+    """Ids of the robots (id -> pose) within `reach` of `position`, nearest first, ties by id."""
+    x, y = float(position[0]), float(position[1])
+    found = []
+    for rid, q in others.items():
+        if rid == exclude:
+            continue
+        d = math.hypot(float(q[0]) - x, float(q[1]) - y)
+        if d <= reach:
+            found.append((d, rid))
+    return [rid for _, rid in sorted(found)]
+
+
+def obstacles_in_range(position, obstacles, reach: float) -> list[int]:
+    """Indices of the obstacles whose edge is within `reach` of `position`, nearest first."""
+    x, y = float(position[0]), float(position[1])
+    found = sorted((math.hypot(o.center[0] - x, o.center[1] - y) - o.radius, i) for i, o in enumerate(obstacles))
+    return [i for d, i in found if d <= reach]
+
+
+def fitted(plan: np.ndarray, horizon: int) -> np.ndarray:
+    """A plan cut or extended (its last input held) to `horizon` rows."""
+    plan = np.asarray(plan, dtype=np.float64).reshape(-1, 2)
+    if len(plan) >= horizon:
+        return plan[:horizon]
+    return np.vstack([plan, np.repeat(plan[-1:], horizon - len(plan), axis=0)])
+
+
+class Slots:
+    """The avoidance part of the problem's parameter vector, filled per step."""
+
+    def __init__(self, params: AvoidParams, horizon: int, radius: float, obstacles=()):
+        self.params, self.horizon, self.radius, self.obstacles = params, horizon, radius, tuple(obstacles)
+        self.size = params.neighbours * (4 + 2 * horizon) + params.obstacles * 3
+        self._empty = np.zeros(self.size)
+        nb = self._neighbour_view(self._empty)
+        nb[:, 0:2] = PARKED
+        ob = self._obstacle_view(self._empty)
+        ob[:, 0:2] = PARKED
+
+    def _neighbour_view(self, p):
+        S = self.params.neighbours
+        return p[: S * (4 + 2 * self.horizon)].reshape(S, 4 + 2 * self.horizon)
+
+    def _obstacle_view(self, p):
+        S = self.params.neighbours
+        return p[S * (4 + 2 * self.horizon):].reshape(self.params.obstacles, 3)
+
+    def fill(self, position, neighbours: tuple[Neighbour, ...]) -> tuple[np.ndarray, int]:
+        """(parameters, how many robots and obstacles are in them) for robot j at `position`."""
+        p = self._empty.copy()
+        nb, ob = self._neighbour_view(p), self._obstacle_view(p)
+        used = neighbours[: self.params.neighbours]
+        for row, n in zip(nb, used):
+            row[0:3] = n.pose
+            row[3:3 + 2 * self.horizon] = fitted(n.plan, self.horizon).ravel()
+            row[-1] = self.radius + n.radius + self.params.margin
+        near = obstacles_in_range(position, self.obstacles, self.params.range)[: self.params.obstacles]
+        for row, i in zip(ob, near):
+            o = self.obstacles[i]
+            row[:] = (o.center[0], o.center[1], self.radius + o.radius + self.params.margin)
+        return p, len(used) + len(near)
+
+
+def gaps(Q_j, params: AvoidParams, horizon: int, slots, roll):
+    """Symbolic distance minus required distance for every slot and step m = 1 .. H (>= 0: clear).
+    Q_j: j's predicted poses (3 x H) at k+1 .. k+H; slots: the SX parameter block of `Slots`;
+    roll: the model's rollout function (world/model.py)."""
+    H, S = horizon, params.neighbours
+    width = 4 + 2 * H
+    out = []
+    for s in range(S):
+        row = slots[s * width:(s + 1) * width]
+        Q_n = roll(row[0:3], ca.reshape(row[3:3 + 2 * H], 2, H))
+        for m in range(H):
+            out.append(_distance(Q_j[0:2, m] - Q_n[0:2, m]) - row[-1])
+    base = S * width
+    for o in range(params.obstacles):
+        row = slots[base + 3 * o: base + 3 * o + 3]
+        for m in range(H):
+            out.append(_distance(Q_j[0:2, m] - row[0:2]) - row[2])
+    return out
+
+
+def _distance(d):
+    return ca.sqrt(d[0] ** 2 + d[1] ** 2 + 1e-9)
