@@ -267,8 +267,9 @@ class Agent:
             return self._loop()
         finally:
             token.undeclare()
-            self.log.info("cpu %.3f s; %.3f s (wall) in the controller over %d steps; rejected %s",
-                          time.process_time(), self.controller_s, self.k, self.rejections.nonzero())
+            self.log.info("cpu %.3f s; %.3f s (wall) in the controller over %d steps; rejected %s%s",
+                          time.process_time(), self.controller_s, self.k, self.rejections.nonzero(),
+                          f"; neighbours' plans used shifted {self.neighbour_shifted} times" if self.avoid else "")
 
     def _loop(self) -> str:
         settle_memory()

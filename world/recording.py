@@ -174,6 +174,10 @@ class Recording:
                                                   colors=[(90, 90, 90)] * len(obstacles), line_radii=0.5,
                                                   labels=[f"obstacle {m}" for m in range(len(obstacles))]), static=True)
         rr.log("map/edges", rr.LineStrips2D.from_fields(colors=[(90, 90, 90)], radii=0.15), static=True)
+        routes = [(n, [r.pose[:2], *r.route.waypoints]) for n, r in enumerate(self.scenario.robots) if r.route is not None]
+        if routes:  # a waypoint root's path, thin, in its colour
+            rr.log("map/routes", rr.LineStrips2D([points for _, points in routes], colors=[self.colours[n] for n, _ in routes],
+                                                 radii=0.2, labels=[f"route of {self.ids[n]}" for n, _ in routes]), static=True)
 
     def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """An event at sim time t (default: the newest step added), written with the next batch."""
