@@ -20,6 +20,11 @@ multiplier, the solution is the hard one (s = 0); when it is not, the solver sti
 the input sequence closest to reaching X_f, which the dual-mode controller reports as mode
 "relaxed" instead of failing. The conventional MPC (no X_f) has lambda = 1 and no constraint.
 
+With params.avoid (collision avoidance, not in the paper; agents/avoidance.py) the problem also
+keeps j's predicted positions at k+1 .. k+H the required distance from each neighbour's path
+and obstacle in its slots, every such constraint softened by one more slack a (in units of
+length): cost + avoid.penalty a + a^2, the same exact-penalty argument as above.
+
 Solver: the Gauss-Newton SQP of agents/sqp.py (convex QPs with daqp), built once on an SX
 graph and compiled to machine code. `formation_terms` is generic over SX/MX so the benchmark builds the very same problem
 in Opti + IPOPT as a baseline.
