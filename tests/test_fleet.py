@@ -61,6 +61,7 @@ def test_the_recording_verifies_and_holds_every_step(chain_run):
     texts = [t for row in events for t in row]
     assert any("enters X_f" in t for t in texts) and any(t.startswith("done at step") for t in texts)
     assert any("mpc -> terminal" in t or "relaxed -> terminal" in t for t in texts)
+    assert not any(" lost" in t for t in texts), [t for t in texts if " lost" in t]  # the robots leave on the final poses: no loss
     solve = frame["/mpc/solve_ms:Scalars:scalars"].dropna()
     assert len(solve) == K + 1
 

@@ -52,6 +52,7 @@ class Recorder:
         self.tokens = Inbox(self.rejections)  # the robots' liveliness changes
         self._instances: dict[str, set[str]] = {}
         self._lost: set[str] = set()
+        self._vanished: dict[str, tuple[float, float]] = {}  # robot -> (monotonic time, sim time) its last token went
 
     # ------------------------------------------------------------ intake
     def _handle(self, key: str, payload: bytes) -> None:
@@ -118,10 +119,14 @@ class Recorder:
                 token.undeclare()
                 self.tokens.unsubscribe_all()
 
+    LOSS_GRACE = 0.5  # s: a token that vanishes as the run ends (the robots leave on the final poses) is no loss
+
     def _liveliness(self) -> None:
         """A robot whose last token vanished during the run is lost, one whose token comes back
-        after that is back: events at the newest step (what the world concludes from the same
-        tokens, as the recording sees it)."""
+        after that is back: events at the step it happened (what the world concludes from the
+        same tokens, as the recording sees it). A loss is logged once LOSS_GRACE has passed
+        without the run ending: the robots leave when the final poses come, and their tokens
+        can reach the recorder before those poses do."""
         while (item := self.tokens.get(0)) is not None:
             key, marker, _ = item
             appeared = marker is APPEARED
@@ -133,14 +138,25 @@ class Recorder:
             t = self.newest * self.scenario.dt
             if appeared:
                 live.add(instance)
+                self._vanished.pop(rid, None)
                 if rid in self._lost:
                     self._lost.discard(rid)
                     self.recording.event(f"robot {rid} back (instance {instance})", "INFO", t)
             else:
                 live.discard(instance)
                 if not live and self.finished is None and self.newest < self.scenario.steps:
-                    self._lost.add(rid)
-                    self.recording.event(f"robot {rid} lost: its liveliness token vanished (process or host gone, or cut off)", "ERROR", t)
+                    self._vanished.setdefault(rid, (time.monotonic(), t))
+
+    def _losses(self, final: bool = False) -> None:
+        """Log the losses whose grace is over (all of them at the end of a run that was not done)."""
+        now = time.monotonic()
+        for rid, (when, t) in list(self._vanished.items()):
+            if self.finished == "done" or self.newest >= self.scenario.steps:
+                del self._vanished[rid]  # the run ended: they left
+            elif final or now - when >= self.LOSS_GRACE:
+                del self._vanished[rid]
+                self._lost.add(rid)
+                self.recording.event(f"robot {rid} lost: its liveliness token vanished (process or host gone, or cut off)", "ERROR", t)
 
     def _take(self, go_on) -> None:
         """Handle what the tap holds, while go_on()."""
@@ -148,7 +164,8 @@ class Recorder:
         for key, payload, _ in self.tap.drain():
             self._handle(key, payload)
             if not go_on():
-                return
+                break
+        self._losses()
 
     def _complete(self, K: int) -> bool:
         n, last, final = len(self.ids), self.steps.get(K - 1), self.steps.get(K)
@@ -166,6 +183,7 @@ class Recorder:
                 break
             time.sleep(0.02)
         pending = len(self.steps)
+        self._losses(final=True)
         try:
             self._flush_ready(final=True)
             if self.rejections.nonzero():

@@ -78,12 +78,16 @@ def _bounds(points: np.ndarray, margin: float) -> rrb.VisualBounds2D:
 
 def blueprint(scenario: Scenario) -> rrb.Blueprint:
     """Opens on sim_time: the map in the root's frame (framed on the formation) beside the world
-    map (framed on the start), the events below; one plot per quantity on the right."""
+    map (framed on the start, the obstacles and the routes), the events below; one plot per
+    quantity on the right."""
     trail = rrb.VisibleTimeRanges([rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.infinite(),
                                                         end=rrb.TimeRangeBoundary.cursor_relative())])
     slots = nominal_slots(scenario)
     root = slots[scenario.robots.index(scenario.robot(scenario.graph.roots[0]))]
     starts = np.array([r.pose[:2] for r in scenario.robots])
+    # the world view frames the start, the obstacles and the waypoint roots' routes
+    scene = [starts, slots] + [np.array(o.center) + o.radius * np.array([[-1, -1], [1, 1]]) for o in scenario.obstacles]
+    scene += [np.array(r.route.waypoints) for r in scenario.robots if r.route is not None]
     # one legend (the first plot's): every plot and the map share the robots' colours
     shown = PLOTS + ((AVOID_PLOT,) if any(r.avoid for r in scenario.robots) else ())
     legends = [rrb.PlotLegend("RightTop", visible=n == 0 and len(scenario.robots) <= LEGEND_MAX) for n in range(len(shown))]
@@ -96,7 +100,7 @@ def blueprint(scenario: Scenario) -> rrb.Blueprint:
                     rrb.Spatial2DView(origin="/frame", name="formation in the root's frame",
                                       visual_bounds=_bounds(slots - root, 25.0)),
                     rrb.Spatial2DView(origin="/map", name="world", overrides={"map/trail": trail},
-                                      visual_bounds=_bounds(np.vstack([starts, slots]), 40.0)),
+                                      visual_bounds=_bounds(np.vstack(scene), 40.0)),
                 ),
                 rrb.TextLogView(origin="/events", name="events"), row_shares=[3, 1]),
             rrb.Grid(*plots, grid_columns=3),
