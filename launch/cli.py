@@ -380,6 +380,11 @@ def main(argv: list[str] | None = None) -> int:
                     m = robot.mpc
                     print(f"  robot {robot.id}: X_f = |x_e|_Q <= {m.terminal_radius:g}, terminal law {robot.terminal}, "
                           f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H) (H = {m.horizon})")
+                if (a := robot.avoid) is not None:
+                    ahead = scenario.gives_way_to(robot.id)
+                    print(f"  robot {robot.id}: avoids robots and obstacles within {a.range:g} (safety radius "
+                          f"{robot.safety_radius:g}, margin {a.margin:g}); gives way to (avoids the predicted paths of) "
+                          f"{', '.join(ahead) or 'nobody'}, avoids the others as they stand")
             return 0
         if args.command == "run":
             if args.in_process:
