@@ -101,6 +101,7 @@ class Agent:
         self.watched: dict[str, int] = {}  # robots whose decisions this one subscribes to for avoidance -> last step in reach
         self.plans: dict[str, dict[int, np.ndarray]] = {}  # the neighbours' plans, by the first step a plan covers
         self.neighbour_shifted = 0  # neighbours' plans used shifted (late or missing)
+        self.ever_watched: set[str] = set()
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)  # the robot's Pose and the world's liveliness: they wake the loop
         self.tap = Tap(self.rejections)  # the leader's decisions and the clock: read when the loop is awake
@@ -141,6 +142,7 @@ class Agent:
             if other not in self.watched:
                 self.tap.subscribe(self.session, self.keys.decision(other))
                 self.plans[other] = {}
+                self.ever_watched.add(other)
             self.watched[other] = k
 
     def _unwatch_stale(self, k: int) -> None:
@@ -269,7 +271,8 @@ class Agent:
             token.undeclare()
             self.log.info("cpu %.3f s; %.3f s (wall) in the controller over %d steps; rejected %s%s",
                           time.process_time(), self.controller_s, self.k, self.rejections.nonzero(),
-                          f"; neighbours' plans used shifted {self.neighbour_shifted} times" if self.avoid else "")
+                          f"; avoidance: subscribed to the decisions of [{', '.join(sorted(self.ever_watched))}], "
+                          f"their plans used shifted {self.neighbour_shifted} times" if self.avoid else "")
 
     def _loop(self) -> str:
         settle_memory()

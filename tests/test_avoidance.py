@@ -20,7 +20,9 @@ from agents.formation import SetPoint
 from agents.mpc import FormationOCP, MPCParams
 from agents.types import InputBounds
 from conftest import reference_run
+from conftest import scenario_path
 from fleet_helpers import read_recording, run_fleet, summary_of
+from launch.scenario import load
 
 SCENARIOS = ("crossing-formations", "obstacle-field", "wedge7-scattered")
 OFF = ("defaults.safety.avoid=false",)
@@ -84,8 +86,6 @@ def test_with_avoidance_no_pair_comes_closer_and_the_formation_reforms(name):
 
 def test_a_robot_in_its_terminal_region_leaves_it_when_its_terminal_path_runs_into_an_obstacle():
     from launch.runner import run_in_process
-    from launch.scenario import load
-    from conftest import scenario_path
 
     scenario = load(scenario_path("obstacle-field"))
     left = []
@@ -109,6 +109,15 @@ def test_with_avoidance_lockstep_over_zenoh_is_bit_identical_to_in_process(name,
         assert robot["cmd_sha256"] == reference["robots"][rid]["cmd_sha256"], rid
         assert robot["avoidance"] == reference["robots"][rid]["avoidance"], rid
     assert summary["unsafe_pairs"] == []
+    scenario = load(scenario_path(name))
+    watched = {}
+    for robot in scenario.robots:  # each agent subscribed only to robots it gives way to (beside its leader)
+        if robot.avoid is None:
+            continue
+        line = next(t for t in (tmp_path / f"agent-{robot.id}.log").read_text().splitlines() if "avoidance: subscribed" in t)
+        watched[robot.id] = set(filter(None, line.split("subscribed to the decisions of [")[1].split("]")[0].split(", ")))
+        assert watched[robot.id] <= set(scenario.gives_way_to(robot.id)) - {robot.leader}, (robot.id, watched[robot.id])
+    assert any(watched.values())  # and some did
     if name == "crossing-formations":  # the recording: who gave way, and the separation plot
         from launch.supervisor import free_port
 
