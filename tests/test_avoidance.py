@@ -5,7 +5,9 @@
 (c) wedge7-scattered: a seven-robot wedge forming from scattered starts.
 Each with avoidance switched off (the positive control: a pair comes closer than the safety
 distance) and on (no pair does, and the formation re-forms); on, in lockstep over Zenoh
-(bit-identical to the in-process run) and in real time (no pair closer either).
+(bit-identical to the in-process run) and in real time (no pair closer either; at rtf 2, half
+the period of the scenario's dt, so the test takes half the wall time and the deadlines are
+tighter).
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ def _reformed(scenario, summary):
         err = robot["final_error"]
         assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
         assert robot["input_bound_violations"] == 0 and robot["mode_steps"].get("fallback", 0) == 0, (rid, robot["mode_steps"])
+        assert robot["first_terminal_step"] is not None and robot["mode_steps"].get("terminal", 0) > 0, rid
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
