@@ -12,6 +12,7 @@ that does not stop within 1.5 s of its turn is killed. What happens when a child
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import sys
 import time
@@ -210,7 +211,9 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
                     "scenario_path": str(Path(scenario_path).resolve()), "overrides": list(overrides), "mode": mode,
                     "secure": security is not None, "observer": str(security.observer_config) if security else None,
                     "placement": placement}
-        (run_dir / "run.json").write_text(json.dumps(run_info) + "\n")  # for observers: written once the router listens
+        partial = run_dir / "run.json.partial"  # for observers: written once the router listens, whole or not at all
+        partial.write_text(json.dumps(run_info) + "\n")
+        os.replace(partial, run_dir / "run.json")
         supervisor.start_spawner(scenario_path, overrides)  # it imports and builds while the recorder starts
         with client_session(endpoint, read_credentials(security.credentials["launcher"]) if security else None, client_tls) as session:
             try:

@@ -186,6 +186,11 @@ def test_stolen_credentials_put_nothing_on_another_robots_keys_and_a_duplicate_r
         assert stat.S_IMODE(stolen.stat().st_mode) == 0o600 and stat.S_IMODE(stolen.parent.stat().st_mode) == 0o700
         assert sorted(p.name for p in stolen.parent.glob("*.json")) == ["robot-3.json"]  # B got its own pieces' only
         assert sorted(p.name for p in next(fleet.work("C").glob("*/security")).glob("*.json")) == ["robot-4.json", "robot-5.json"]
+        # a second robot 3 on host B, with robot 3's credentials, is refused (started first: on a slow machine the
+        # probes below can take longer than the run, and a robot 3 started after the run has nobody to be a duplicate of)
+        duplicate = fleet.net.popen("B", [*FLEET, "agent", str(next(fleet.work("B").glob("*/scenario.toml"))), "--connect",
+                                          fleet.host_router("B"), "--run", run, "--robot", "3", "--mode", "realtime",
+                                          "--auth", str(stolen)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         observer = fleet.run_dir / "security" / "observer.json"
         tap_out = tmp_path / "tap.json"
         tap = fleet.net.popen("A", [*PROBE, "tap", info["router"], str(observer), run, "14", str(tap_out)], cwd=ROOT)
@@ -198,10 +203,6 @@ def test_stolen_credentials_put_nothing_on_another_robots_keys_and_a_duplicate_r
         # on host B they get in, but B's router passes only robot 3's own keys
         forged = _probe(fleet, "B", "forge", fleet.host_router("B"), str(stolen), run, "4", "3")
         assert forged.returncode == 0, forged.stderr[-2000:]
-        # a second robot 3 on host B, with robot 3's credentials, is refused
-        duplicate = fleet.net.popen("B", [*FLEET, "agent", str(next(fleet.work("B").glob("*/scenario.toml"))), "--connect",
-                                          fleet.host_router("B"), "--run", run, "--robot", "3", "--mode", "realtime",
-                                          "--auth", str(stolen)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         _, duplicate_err = duplicate.communicate(timeout=30)
         tap.wait(timeout=30)
         rc = fleet.finish()
