@@ -32,8 +32,12 @@ def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, tim
     processes by PID."""
     import websocket
 
+    import rerun_cli
+
     grpc, web, devtools = ports
-    rerun = Path(__file__).resolve().parent.parent / ".venv" / "bin" / "rerun"
+    # the viewer binary itself: `.venv/bin/rerun` is a Python wrapper that runs it as a child, and stopping the
+    # wrapper by its PID left the viewer running (found: a dozen orphaned viewers, each taking 15-35% of a core)
+    rerun = Path(rerun_cli.__file__).resolve().parent / "rerun"
     viewer = subprocess.Popen([str(rerun), str(rrd), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
                                "--web-viewer-port", str(web)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     browser = None
@@ -76,3 +80,19 @@ def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, tim
                 except subprocess.TimeoutExpired:
                     process.kill()
                     process.wait(5)
+        left = _serving(grpc)
+        assert not left, f"viewer processes left on port {grpc}: {left}"
+
+
+def _serving(port: int) -> list[int]:
+    """PIDs of processes whose command line serves the web viewer on `port` (there should be none)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"--serve-web" in argv and str(port).encode() in argv:
+                found.append(int(entry.name))
+    return found
