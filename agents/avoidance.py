@@ -85,12 +85,18 @@ class Slots:
 
     def __init__(self, params: AvoidParams, horizon: int, radius: float, obstacles=()):
         self.params, self.horizon, self.radius, self.obstacles = params, horizon, radius, tuple(obstacles)
-        self.size = params.neighbours * (4 + 2 * horizon) + params.obstacles * 3
+        self.size = self.size_for(params, horizon)
         self._empty = np.zeros(self.size)
         nb = self._neighbour_view(self._empty)
         nb[:, 0:2] = PARKED
         ob = self._obstacle_view(self._empty)
         ob[:, 0:2] = PARKED
+
+    @staticmethod
+    def size_for(params: AvoidParams, horizon: int) -> int:
+        """Entries of the parameter block: per neighbour slot pose, plan and required distance,
+        per obstacle slot centre and required distance."""
+        return params.neighbours * (4 + 2 * horizon) + params.obstacles * 3
 
     def _neighbour_view(self, p):
         S = self.params.neighbours

@@ -35,6 +35,8 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from agents.avoidance import Slots
@@ -106,8 +108,7 @@ class MPCController:
         if clearance < 0:
             self._left_terminal = True
             return None
-        return Decision(u=decision.u, plan=decision.plan, mode=decision.mode, status=decision.status,
-                        avoid=self._avoid_word(clearance), clearance=clearance)
+        return dataclasses.replace(decision, avoid=self._avoid_word(clearance), clearance=clearance)
 
     def _avoid_word(self, clearance: float) -> str:
         if clearance < -self.INTRUSION:

@@ -99,7 +99,7 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
     """The problem's pieces for inputs U (2 x H), on SX, MX or numbers: the stage residuals
     r_m (J_H = sum_m |r_m|^2), the terminal residuals (sqrt(Q) x_e(k+H), then sqrt(Q) x_e of
     the M = params.invariance_steps steps of the terminal law's closed loop after it, when
-    `law` is given) and X_e (3 x H). setpoint: a SetPoint, or [dx^d, dy^d] (numbers or symbols);
+    `law` is given), X_e (3 x H) and j's predicted poses Q_j (3 x H, k+1 .. k+H). setpoint: a SetPoint, or [dx^d, dy^d] (numbers or symbols);
     law_setpoint: the law's own set point (its `setpoint`, numbers or symbols)."""
     H = params.horizon
     xy = setpoint.cartesian if isinstance(setpoint, SetPoint) else setpoint
@@ -119,7 +119,7 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
                                                  law.memory_symbolic(before_i, before_j, U[:, H - 1], law_setpoint),
                                                  U_i[:, H - 1], law_setpoint, params.invariance_steps):
             terminals.append(weighted(ca.vertcat(*cartesian_error(q_i_m, q_j_m, (xy[0], xy[1])))))
-    return residuals, terminals, ca.horzcat(*errors)
+    return residuals, terminals, ca.horzcat(*errors), Q_j
 
 
 def _largest(values):
@@ -141,16 +141,16 @@ def _build(dt: float, params: MPCParams, law):
     q_j, q_i = ca.SX.sym("q_j", 3), ca.SX.sym("q_i", 3)
     U_i = ca.SX.sym("U_i", 2, H)
     xy, law_xy = ca.SX.sym("setpoint", 2), ca.SX.sym("law_setpoint", 2)
-    slots = ca.SX.sym("slots", Slots(avoid, H, 0.0).size if avoid else 0)
+    slots = ca.SX.sym("slots", Slots.size_for(avoid, H) if avoid else 0)
     p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy, slots)
-    residuals, terminals, X_e = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
+    residuals, terminals, X_e, Q_j = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
                                                 law_setpoint=law_xy)
     J = sum(ca.sumsqr(r) for r in residuals)
     dual = params.terminal_radius is not None
     r2 = params.terminal_radius ** 2 if dual else 0.0
     excess = _largest([ca.sumsqr(t) for t in terminals]) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
-    clear = gaps(rollout(dt, H)(q_j, U), avoid, H, slots, rollout(dt, H)) if avoid else []
-    clearance = _smallest(clear) if clear else ca.SX(np.inf)
+    clear = gaps(Q_j, avoid, H, slots, rollout(dt, H)) if avoid else []
+    clearance = ca.mmin(ca.vertcat(*clear)) if clear else ca.SX(np.inf)
     name = "ocp_avoid" if avoid else "ocp"
     evaluate = Buffered(compiled(ca.Function(f"{name}_evaluate", [ca.vec(U_scaled), p], [J, excess, X_e, clearance])))
     z, lbz, ubz, cost, extra, constraints, elastic = ca.vec(U_scaled), [], [], 0, [], [], []
@@ -169,13 +169,6 @@ def _build(dt: float, params: MPCParams, law):
                             lbz=np.r_[lower, lbz], ubz=np.r_[upper, ubz], max_iter=params.max_iter, elastic=tuple(elastic),
                             name=f"{name}_sqp")
     return scale, evaluate, solver
-
-
-def _smallest(values):
-    out = values[0]
-    for v in values[1:]:
-        out = ca.fmin(out, v)
-    return out
 
 
 _PROBLEMS: dict[tuple, tuple] = {}
@@ -217,7 +210,7 @@ class FormationOCP:
             _PROBLEMS[key] = _build(dt, params, law)
         self._scale, self._evaluate, self._solver = _PROBLEMS[key]
         H = params.horizon
-        self._slots = 0 if params.avoid is None else Slots(params.avoid, H, 0.0).size
+        self._slots = 0 if params.avoid is None else Slots.size_for(params.avoid, H)
         self._p = np.zeros(6 + 2 * H + 4 + self._slots)
         self._p[6 + 2 * H:8 + 2 * H] = self.setpoint
         if law is not None:

@@ -101,6 +101,8 @@ class Agent:
         self.watched: dict[str, int] = {}  # robots whose decisions this one subscribes to for avoidance -> last step in reach
         self.plans: dict[str, dict[int, np.ndarray]] = {}  # the neighbours' plans, by the first step a plan covers
         self.neighbour_shifted = 0  # neighbours' plans used shifted (late or missing)
+        self.plan_lengths = {r.id: scenario.plan_length(r.id) for r in scenario.robots}  # looked up per message and step
+        self.radii = {r.id: r.safety_radius for r in scenario.robots}
         self.ever_watched: set[str] = set()
         self.rejections = Rejections(log)
         self.inbox = Inbox(self.rejections)  # the robot's Pose and the world's liveliness: they wake the loop
@@ -183,7 +185,7 @@ class Agent:
                 self._check_step(k, k >= self.k and k not in self.leader_plans)
                 self.leader_plans[k] = decision.plan
             elif family == "decision" and subject in self.watched:
-                decision = decode(payload, expect="decision", subject=subject, rows=self.scenario.plan_length(subject))
+                decision = decode(payload, expect="decision", subject=subject, rows=self.plan_lengths[subject])
                 self._fresh_plan(decision)
                 k = decision.k + 1
                 self._check_step(k, k >= self.k and k not in self.plans[subject])
@@ -370,13 +372,13 @@ class Agent:
         out = []
         for n in in_range(pose.pose, measured, self.avoid.range, exclude=self.robot_id):
             plans = self.leader_plans if n == self.leader else self.plans.get(n)
-            plan = initial_plan(self.scenario.plan_length(n)) if k == 0 or plans is None else plans.get(k)
+            plan = initial_plan(self.plan_lengths[n]) if k == 0 or plans is None else plans.get(k)
             if plan is None:
                 if not (self.mode == "realtime" and time.monotonic() - self._pose_seen_at > self.wait):
                     return None
                 self.neighbour_shifted += 1
-                plan = self._shifted(plans, k, self.scenario.plan_length(n))
-            out.append(Neighbour(n, np.array(measured[n]), plan, self.scenario.robot(n).safety_radius))
+                plan = self._shifted(plans, k, self.plan_lengths[n])
+            out.append(Neighbour(n, np.array(measured[n]), plan, self.radii[n]))
         return tuple(out)
 
     def _leader_plan(self, k: int) -> tuple[np.ndarray | None, str]:
