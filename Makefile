@@ -47,10 +47,10 @@ demo: $(STAMP)
 # The same chain over three simulated hosts (network namespaces A, B, C; needs root and
 # iproute2): where each robot ran, the cross-host latency, and the bit-for-bit comparison.
 demo-hosts: $(STAMP) $(IPROUTE_STAMP)
-	$(PY) -m launch.simhosts --run-dir runs/demo-hosts
+	$(PY) -m launch.hosts.simulated --run-dir runs/demo-hosts
 	$(VENV)/bin/fleet run launch/scenarios/paper-c-chain5.toml --in-process --quiet --summary runs/demo-hosts/reference.json > /dev/null
 	$(VENV)/bin/fleet compare runs/demo-hosts/summary.json runs/demo-hosts/reference.json
-	$(PY) -m launch.simhosts --run-dir runs/demo-hosts-realtime --mode realtime
+	$(PY) -m launch.hosts.simulated --run-dir runs/demo-hosts-realtime --mode realtime
 
 test: $(STAMP) $(CHROMIUM_STAMP) $(IPROUTE_STAMP)
 	$(PY) -m pytest -q

@@ -111,9 +111,6 @@ class FormationGraph:
     def leader_of(self, robot: str) -> str | None:
         return next((e.leader for e in self.edges if e.follower == robot), None)
 
-    def edge_to(self, follower: str) -> Edge | None:
-        return next((e for e in self.edges if e.follower == follower), None)
-
     def followers_of(self, robot: str) -> tuple[str, ...]:
         return tuple(e.follower for e in self.edges if e.leader == robot)
 

@@ -10,7 +10,7 @@ Symbols follow the paper. For a pair (R_i, R_j), leader i and follower j, poses 
 - Cartesian error, eq. (3): x_e = [dx^d - dx, dy^d - dy, wrap(theta_i - theta_j)].
 - Polar error: e_ij = [l^d - l, wrap(eta^d - eta)].
 
-Every function is written once for numbers and CasADi symbols alike: `_ops` picks `math` for
+Every function is written once for numbers and CasADi symbols alike: `ops` picks `math` for
 numbers (fast) and `casadi` for symbols, so the same lines build the MPC's prediction and
 compute the numbers a controller or a summary uses.
 """
@@ -25,14 +25,14 @@ import numpy as np
 _NUMBERS = (float, int, np.floating, np.integer)
 
 
-def _ops(*values):
+def ops(*values):
     """math for plain numbers, casadi for anything symbolic."""
     return math if all(isinstance(v, _NUMBERS) for v in values) else ca
 
 
 def wrap(angle):
     """Angle wrapped to (-pi, pi] (symbolically atan2(sin, cos), which is -pi at -pi exactly)."""
-    if _ops(angle) is ca:
+    if ops(angle) is ca:
         return ca.atan2(ca.sin(angle), ca.cos(angle))
     wrapped = math.atan2(math.sin(angle), math.cos(angle))
     return wrapped + 2.0 * math.pi if wrapped <= -math.pi else wrapped
@@ -42,7 +42,7 @@ def leader_frame_offset(q_i, q_j):
     """(dx, dy): the follower's position a_j in the leader's frame attached to a_i, theta_i."""
     ddx = q_j[0] - q_i[0]
     ddy = q_j[1] - q_i[1]
-    m = _ops(q_i[2])
+    m = ops(q_i[2])
     c, s = m.cos(q_i[2]), m.sin(q_i[2])
     return c * ddx + s * ddy, -s * ddx + c * ddy
 
@@ -56,7 +56,7 @@ def cartesian_error(q_i, q_j, setpoint):
 def separation_bearing(q_i, point_j):
     """(l_ij, eta_ij) of a follower point [x, y] seen from the leader q_i; eta in (0, 2 pi]."""
     ddx, ddy = q_i[0] - point_j[0], q_i[1] - point_j[1]
-    m = _ops(ddx, ddy)
+    m = ops(ddx, ddy)
     zeta = m.atan2(ddy, ddx)
     l_ij = m.sqrt(ddx * ddx + ddy * ddy)
     return l_ij, math.pi + wrap(zeta - q_i[2])

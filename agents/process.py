@@ -31,12 +31,12 @@ declare, see each other, and the one whose instance id sorts later leaves.
 
 Collision avoidance (agents/avoidance.py): the world's Pose carries the poses of the robots
 within this one's sensing reach (sensing range plus a lead). The agent subscribes to the
-decisions of those of them it gives way to (launch/scenario.py: Scenario.gives_way_to): those in
+decisions of those of them it gives way to (protocol/scenario: Scenario.gives_way_to): those in
 reach at the start before it declares its token, the others as they come into reach; a robot out
 of reach for FORGET_STEPS steps is unsubscribed. So it receives their plans, not the whole
 fleet's traffic. The robots within the sensing range are its neighbours: the plans of those it
 gives way to are waited for like the leader's (lockstep) or shifted when late (real time), the
-others stand where they are measured, exactly as the in-process runner (launch/runner.py)
+others stand where they are measured, exactly as the in-process runner (launch/analysis/runner.py)
 hands them to the controller. The lead is what lets a subscription declared
 when a robot comes into reach be in place before that robot's plan is needed.
 
@@ -56,15 +56,15 @@ import numpy as np
 import zenoh
 
 from agents.avoidance import Neighbour, in_range
+from agents.factory import build_controller
 from agents.geometry import formation_errors
 from agents.plans import initial_plan
 from agents.types import Observation
-from launch.controllers import build_controller
-from launch.scenario import Scenario
 from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections, Tap
 from protocol.keys import WORLD, Keys
+from protocol.lifecycle import instance_id, settle_memory
 from protocol.messages import Decision, MessageError, Pose, decode, encode, now_ns
-from protocol.process import instance_id, settle_memory
+from protocol.scenario import Scenario
 
 
 class AgentAbort(RuntimeError):
@@ -361,7 +361,7 @@ class Agent:
 
     def _neighbours(self, k: int, pose) -> tuple[Neighbour, ...] | None:
         """The robots within this one's sensing range, nearest first, with the plans u_hat(.; k)
-        of those it gives way to and zeros (standing) for the others (as launch/runner.py's
+        of those it gives way to and zeros (standing) for the others (as launch/analysis/runner.py's
         `neighbours`); None to keep waiting for a plan (lockstep, or real time until `wait` is
         over: then the last one shifted). Also keeps the subscriptions to the robots in reach."""
         measured = pose.measured

@@ -43,7 +43,7 @@ import casadi as ca
 import numpy as np
 
 from agents.formation import SetPoint
-from agents.geometry import _ops, polar_error, separation_bearing, wrap
+from agents.geometry import ops, polar_error, separation_bearing, wrap
 from agents.terminal import TerminalLaw
 
 # |v_j| below this makes g numerically singular (det g = v_j / l).
@@ -62,7 +62,7 @@ class RobustParams:
 def error_dynamics(gamma, l_ij, v_j):
     """(g, h) of e'' = g [a_j, w_j] - h v_j^2 with the leader at rest; numbers give numpy
     arrays, CasADi symbols nested lists."""
-    m = _ops(gamma, l_ij, v_j)
+    m = ops(gamma, l_ij, v_j)
     c, s = m.cos(gamma), m.sin(gamma)
     g = [[-c, -v_j * s], [s / l_ij, -v_j * c / l_ij]]
     h = [s * s / l_ij, 2.0 * s * c / (l_ij * l_ij)]

@@ -27,7 +27,7 @@ import casadi as ca
 import numpy as np
 
 from agents.formation import SetPoint
-from agents.geometry import _ops, cartesian_to_polar, separation_bearing, wrap
+from agents.geometry import cartesian_to_polar, ops, separation_bearing, wrap
 from agents.terminal import TerminalLaw
 
 
@@ -40,7 +40,7 @@ class SBCParams:
 
 def offset_point(q_j, d: float):
     """p_j = a_j + d (cos theta_j, sin theta_j), on numbers or symbols."""
-    m = _ops(q_j[2])
+    m = ops(q_j[2])
     return q_j[0] + d * m.cos(q_j[2]), q_j[1] + d * m.sin(q_j[2])
 
 

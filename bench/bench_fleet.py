@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from launch.runner import run_in_process
-from launch.scenario import dumps, parse
-from launch.summary import cmd_sha256
+from launch.analysis.runner import run_in_process
+from launch.analysis.summary import cmd_sha256
+from protocol.scenario import dumps, parse
 
 TEMPLATE = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
 CLOCK_TICK = os.sysconf("SC_CLK_TCK")

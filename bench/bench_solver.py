@@ -27,11 +27,11 @@ import casadi as ca
 import numpy as np
 
 from agents.dualmode import MPCController
+from agents.factory import terminal_law
 from agents.geometry import cartesian_error
 from agents.mpc import FormationOCP, OCPResult, formation_terms, stage_cost
-from launch.controllers import terminal_law
-from launch.runner import RunRecord, run_in_process
-from launch.scenario import Scenario, load
+from launch.analysis.runner import RunRecord, run_in_process
+from protocol.scenario import Scenario, load
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
 
@@ -108,7 +108,7 @@ class Recording:
 
 def closed_loop(scenario: Scenario, make_ocp) -> RunRecord:
     """Run the scenario with every MPC robot's problem solved by make_ocp(robot)."""
-    import launch.controllers as factory
+    import agents.factory as factory
 
     original = factory.MPCController
 
@@ -141,8 +141,8 @@ def closed_loop_cost(scenario: Scenario, record: RunRecord) -> dict[str, float]:
 def spread(path: str, trials: int) -> None:
     """The closed-loop cost ratio (project / IPOPT with the same warm start) over random starts:
     is a ratio away from 1 the solver, or which local minimum each one falls into?"""
-    from launch.montecarlo import Draw, perturbed
-    from launch.scenario import load_raw, parse
+    from launch.analysis.montecarlo import Draw, perturbed
+    from protocol.scenario import load_raw, parse
 
     raw = load_raw(path, ["defaults.mpc.invariance_steps=0"])
     ratios, per_robot = [], {}

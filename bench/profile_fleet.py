@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 from bench.bench_fleet import chain_scenario
-from launch.scenario import dumps
+from protocol.scenario import dumps
 
 TICK = os.sysconf("SC_CLK_TCK")
 CATEGORIES = [  # (name, pattern on the stack, leaf last); the first that matches wins

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.bench_fleet import chain_scenario
-from launch.scenario import dumps
+from protocol.scenario import dumps
 
 GROWTH_LIMIT_MB = 5.0
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import signal
 import sys
 
-# Until a command installs its own stop handling (protocol.process), SIGINT and SIGTERM end the
+# Until a command installs its own stop handling (protocol.lifecycle), SIGINT and SIGTERM end the
 # process at once, from the kernel: no KeyboardInterrupt traceback out of whatever import was
 # running (the imports take a large part of a second), and nothing to lose yet. An exception
 # raised by a handler is not safe here: importlib ignores it inside its own callbacks.
@@ -35,33 +35,43 @@ import json  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from launch.scenario import ScenarioError, load  # noqa: E402
-from protocol.process import Stop  # noqa: E402
+from launch.scenarios import resolve  # noqa: E402
+from protocol.lifecycle import Stop  # noqa: E402
+from protocol.scenario import ScenarioError, load  # noqa: E402
+
+MODES = ("lockstep", "realtime")
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fleet", description="Leader-follower formations under dual-mode MPC")
     sub = parser.add_subparsers(dest="command", required=True)
+    _run_parsers(sub)
+    _host_parsers(sub)
+    _piece_parsers(sub)
+    _analysis_parsers(sub)
+    return parser
 
-    def scenario_args(p):
-        p.add_argument("scenario", help="scenario TOML file, or the name of a shipped one (fleet list)")
-        p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                       help="override a scenario value (TOML syntax), e.g. scenario.dt=0.1 or robots.2.mpc.H=8")
 
-    def bus_args(p):
-        p.add_argument("--connect", required=True, metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
-        p.add_argument("--run", required=True, metavar="RUN", help="run id shared by every process of the run")
-        p.add_argument("--auth", type=Path, help="credentials file (JSON: user, password) for the router's access control")
-        p.add_argument("--tls", type=Path, metavar="DIR", help="directory with ca.pem, client.pem, client.key (mutual TLS)")
+def _scenario_args(p) -> None:
+    p.add_argument("scenario", help="scenario TOML file, or the name of a shipped one (fleet list)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scenario value (TOML syntax), e.g. scenario.dt=0.1 or robots.2.mpc.H=8")
 
-    modes = ("lockstep", "realtime")
+
+def _bus_args(p) -> None:
+    p.add_argument("--connect", required=True, metavar="ENDPOINT", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--run", required=True, metavar="RUN", help="run id shared by every process of the run")
+    p.add_argument("--auth", type=Path, help="credentials file (JSON: user, password) for the router's access control")
+    p.add_argument("--tls", type=Path, metavar="DIR", help="directory with ca.pem, client.pem, client.key (mutual TLS)")
+
+
+def _run_parsers(sub) -> None:
     check = sub.add_parser("check", help="validate a scenario file")
-    scenario_args(check)
-
+    _scenario_args(check)
     run = sub.add_parser("run", help="run a scenario: the fleet over Zenoh, or --in-process")
-    scenario_args(run)
+    _scenario_args(run)
     run.add_argument("--in-process", action="store_true", help="the single-process reference runner")
-    run.add_argument("--mode", choices=modes, default="lockstep")
+    run.add_argument("--mode", choices=MODES, default="lockstep")
     run.add_argument("--rtf", type=float, default=1.0, help="real-time factor in realtime mode (2 = twice as fast)")
     run.add_argument("--record", type=Path, help="recording path (default RUN_DIR/run.rrd)")
     run.add_argument("--summary", type=Path, help="summary JSON path (default RUN_DIR/summary.json)")
@@ -74,62 +84,210 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--listen", metavar="ENDPOINT", help="where other hosts reach this host's router, e.g. tcp/192.0.2.10:7447")
     run.add_argument("--keys", type=Path, metavar="DIR", help="the hosts' key files (default ~/.config/formation-fleet/hosts)")
 
+
+def _host_parsers(sub) -> None:
     keys = sub.add_parser("keys", help="make host credentials for a fleet over several hosts (once)")
     keys.add_argument("hosts", nargs="+", metavar="HOST")
     keys.add_argument("--dir", type=Path, help="where (default ~/.config/formation-fleet/hosts)")
-
     host = sub.add_parser("host", help="a host's daemon: starts and stops this host's pieces for a launcher")
     host.add_argument("--name", required=True)
     host.add_argument("--key", type=Path, required=True, help="this host's key file (from `fleet keys`)")
     host.add_argument("--connect", required=True, metavar="ENDPOINT", help="the launcher's --listen endpoint")
     host.add_argument("--work", type=Path, help="run directories (default ~/.local/state/formation-fleet/host/NAME)")
 
+
+def _piece_parsers(sub) -> None:
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
     router.add_argument("--config", help="json5 router configuration (authentication, access control)")
-
     world = sub.add_parser("world", help="the world process (plant)")
-    scenario_args(world)
-    bus_args(world)
-    world.add_argument("--mode", choices=modes, default="lockstep")
+    _scenario_args(world)
+    _bus_args(world)
+    world.add_argument("--mode", choices=MODES, default="lockstep")
     world.add_argument("--rtf", type=float, default=1.0)
     world.add_argument("--expect", action="append", default=[], choices=["recorder"], help="wait for this role before step 0")
     world.add_argument("--timing", type=Path, help="write per-step timing (JSON) here at the end")
-
     agent = sub.add_parser("agent", help="one robot")
-    scenario_args(agent)
-    bus_args(agent)
+    _scenario_args(agent)
+    _bus_args(agent)
     agent.add_argument("--robot", required=True)
-    agent.add_argument("--mode", choices=modes, default="lockstep")
+    agent.add_argument("--mode", choices=MODES, default="lockstep")
     agent.add_argument("--rtf", type=float, default=1.0, help="real-time factor (sets how long it waits for its leader)")
-
     record = sub.add_parser("record", help="record a run into a Rerun .rrd file")
-    scenario_args(record)
-    bus_args(record)
+    _scenario_args(record)
+    _bus_args(record)
     record.add_argument("--out", type=Path, required=True)
 
-    sub.add_parser("list", help="the shipped scenarios and what they show")
 
+def _analysis_parsers(sub) -> None:
+    sub.add_parser("list", help="the shipped scenarios and what they show")
     figures = sub.add_parser("figures", help="the paper's kind of figures (PNG and PDF) from a run directory")
     figures.add_argument("run_dir", type=Path)
     figures.add_argument("--out", type=Path, help="output directory (default: the run directory)")
-
     mc = sub.add_parser("montecarlo", help="a scenario over random initial poses, in-process: convergence and Lemma 4.3")
-    scenario_args(mc)
+    _scenario_args(mc)
     mc.add_argument("--trials", type=int, default=200)
     mc.add_argument("--seed", type=int, default=1)
     mc.add_argument("--offset", type=float, default=30.0, help="followers start uniformly in a disc of this radius around their slots")
     mc.add_argument("--heading", type=float, default=0.6, help="and with a heading offset uniform in [-heading, heading] (rad)")
     mc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     mc.add_argument("--out", type=Path, help="output directory (default runs/montecarlo-<scenario>-seed<S>/)")
-
     compare = sub.add_parser("compare", help="are two runs' commands and final poses identical?")
     compare.add_argument("summaries", type=Path, nargs=2)
-    return parser
 
 
-def _compare(a_path: Path, b_path: Path) -> int:
-    a, b = (json.loads(p.read_text()) for p in (a_path, b_path))
+
+def cmd_check(args) -> int:
+    scenario = load(args.scenario, args.overrides)
+    print(f"{args.scenario}: ok ({len(scenario.robots)} robots, {scenario.steps} steps of {scenario.dt})")
+    for robot in scenario.robots:
+        if robot.controller == "dual-mode":
+            m = robot.mpc
+            print(f"  robot {robot.id}: X_f = |x_e|_Q <= {m.terminal_radius:g}, terminal law {robot.terminal}, "
+                  f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H) (H = {m.horizon})")
+        if (a := robot.avoid) is not None:
+            ahead = scenario.gives_way_to(robot.id)
+            print(f"  robot {robot.id}: avoids robots and obstacles within {a.range:g} (safety radius "
+                  f"{robot.safety_radius:g}, margin {a.margin:g}); gives way to (avoids the predicted paths of) "
+                  f"{', '.join(ahead) or 'nobody'}, avoids the others as they stand")
+    return 0
+
+
+def cmd_run(args) -> int:
+    scenario = load(args.scenario, args.overrides)
+    if args.in_process:
+        return _in_process(args, scenario)
+    if not args.rtf > 0:
+        return _usage("fleet run: --rtf must be > 0")
+    if args.place:
+        scenario = _placed(scenario, args.place)
+    if scenario.placement and not args.listen:
+        return _usage("fleet run: --listen ENDPOINT is needed to place pieces on other hosts (where they reach this host)")
+    if scenario.placement and args.insecure:
+        return _usage("fleet run: --insecure cannot place pieces on other hosts (their channel needs the host keys)")
+    if args.listen and not _endpoint_ok(args.listen):
+        return _usage(f"fleet run: --listen {args.listen!r} must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT")
+    if args.listen and args.tls != args.listen.startswith("tls/"):
+        return _usage("fleet run: --listen must be tls/... with --tls, and tcp/... without")
+    from launch.hosts.keys import HostKeyError
+    from launch.local.fleet import run_fleet
+
+    try:
+        return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
+                         rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
+                         secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys)
+    except HostKeyError as error:
+        return _usage(f"fleet run: {error}")
+
+
+def _usage(line: str) -> int:
+    """A bad command line: one line on stderr, exit code 2, nothing started."""
+    print(line, file=sys.stderr)
+    return 2
+
+
+def _in_process(args, scenario) -> int:
+    from launch.analysis.runner import run_in_process
+    from launch.analysis.summary import build_summary, format_summary
+
+    record = run_in_process(scenario, progress=None if args.quiet else _progress)
+    summary = build_summary(scenario, record, mode="in-process")
+    print(format_summary(summary))
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"summary written to {args.summary}")
+    return 0
+
+
+def _progress(done: int, total: int, what: str = "step") -> None:
+    if done == total or done % max(1, total // 20) == 0:
+        print(f"\r  {what} {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+
+def _placed(scenario, flags: list[str]):
+    """The scenario with its placement replaced by --place HOST=ID,ID,... flags."""
+    import dataclasses
+
+    from protocol.scenario import parse_placement
+
+    table: dict[str, list[str]] = {}
+    for flag in flags:
+        host, sep, pieces = flag.partition("=")
+        if not sep or not pieces:
+            raise ScenarioError(f"--place {flag}", "must be HOST=ID,ID,...")
+        table.setdefault(host, []).extend(p.strip() for p in pieces.split(","))
+    return dataclasses.replace(scenario, placement=parse_placement(table, {r.id for r in scenario.robots}, where="--place"))
+
+
+def _endpoint_ok(endpoint: str) -> bool:
+    scheme, _, rest = endpoint.partition("/")
+    address, _, port = rest.rpartition(":")
+    return scheme in ("tcp", "tls") and bool(address) and port.isdigit() and 0 < int(port) < 65536
+
+
+def cmd_piece(args) -> int:
+    """fleet router | world | agent | record: launch/pieces.py."""
+    from launch.pieces import run_piece
+
+    return run_piece(args, None if args.command == "router" else load(args.scenario, args.overrides))
+
+
+def cmd_keys(args) -> int:
+    from launch.hosts.keys import HostKeyError, default_key_dir, make_keys
+
+    directory = args.dir or default_key_dir()
+    try:
+        written = make_keys(directory, args.hosts)
+    except HostKeyError as error:
+        return _usage(f"fleet keys: {error}")
+    for path in written:
+        print(f"{path}: copy it to host {path.stem} (mode 0600) and start `fleet host --name {path.stem} --key FILE --connect ...` there")
+    kept = [h for h in args.hosts if directory / f"{h}.host" not in written]
+    if kept:
+        print(f"kept the existing keys of {', '.join(kept)} in {directory}")
+    return 0
+
+
+def cmd_host(args) -> int:
+    from launch.hosts.daemon import run_host
+    from launch.hosts.keys import HostKeyError
+    from protocol.lifecycle import install_stop_handlers, process_logger
+
+    if not _endpoint_ok(args.connect):
+        return _usage(f"fleet host: --connect {args.connect!r} must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT")
+    log = process_logger(f"host-{args.name}")
+    install_stop_handlers(deadline=8.0)  # closing a run stops its pieces (1.5 s), the spawner (1.5 s) and the router
+    try:
+        return run_host(name=args.name, key_path=args.key, connect=args.connect, work=args.work, log=log)
+    except (HostKeyError, ValueError) as error:
+        return _usage(f"fleet host: {error}")
+    except Stop as stop:
+        log.info("stopped by %s", stop)
+        return 128 + stop.signum
+
+
+def cmd_list(args) -> int:
+    from launch.scenarios import shipped
+
+    for name, description in shipped():
+        print(f"{name:<28} {description}")
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from launch.analysis.figures import write_figures
+
+    try:
+        written = write_figures(args.run_dir, args.out)
+    except ScenarioError as error:
+        return _usage(f"fleet figures: {error}")
+    print("\n".join(str(p) for p in written))
+    return 0
+
+
+def cmd_compare(args) -> int:
+    a, b = (json.loads(p.read_text()) for p in args.summaries)
     same = a["robots"].keys() == b["robots"].keys()
     for rid in a["robots"]:
         ra, rb = a["robots"][rid], b["robots"].get(rid, {})
@@ -140,19 +298,17 @@ def _compare(a_path: Path, b_path: Path) -> int:
     return 0 if same else 1
 
 
-def _montecarlo(args) -> int:
+def cmd_montecarlo(args) -> int:
     import os
 
-    from launch.montecarlo import Draw, format_table, picture, run_study, table
-    from launch.scenario import load_raw, parse
+    from launch.analysis.montecarlo import Draw, format_table, picture, run_study, table
+    from protocol.scenario import load_raw, parse
 
     for name in ("trials", "offset", "heading"):
         if not getattr(args, name) > 0:
-            print(f"fleet montecarlo: --{name} must be > 0", file=sys.stderr)
-            return 2
+            return _usage(f"fleet montecarlo: --{name} must be > 0")
     if args.workers < 0:
-        print("fleet montecarlo: --workers must be >= 0 (0: one per core)", file=sys.stderr)
-        return 2
+        return _usage("fleet montecarlo: --workers must be >= 0 (0: one per core)")
     raw = load_raw(args.scenario, args.overrides)
     scenario = parse(raw)
     workers = args.workers or os.cpu_count() or 1
@@ -174,250 +330,17 @@ def _montecarlo(args) -> int:
     return 0
 
 
-def _progress(done: int, total: int, what: str = "step") -> None:
-    if done == total or done % max(1, total // 20) == 0:
-        print(f"\r  {what} {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
-
-
-def _in_process(args, scenario) -> int:
-    from launch.runner import run_in_process
-    from launch.summary import build_summary, format_summary
-
-    record = run_in_process(scenario, progress=None if args.quiet else _progress)
-    summary = build_summary(scenario, record, mode="in-process")
-    print(format_summary(summary))
-    if args.summary is not None:
-        args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(json.dumps(summary, indent=2) + "\n")
-        print(f"summary written to {args.summary}")
-    return 0
-
-
-def _piece(args, scenario) -> int:
-    """One process of a distributed run: router, world, agent or recorder."""
-    from protocol.process import StopFlag, die_with_parent, install_stop_handlers, process_logger
-
-    name = args.command if args.command != "agent" else f"agent-{args.robot}"
-    log = process_logger(name)
-    stop_flag = StopFlag()  # the recorder's loop winds down on it
-    if args.command == "agent" and args.robot in scenario.faults.ignore_stop:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # test double: a process that ignores SIGINT and SIGTERM
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    elif args.command == "record":  # rerun swallows exceptions raised inside its calls: use a flag
-        install_stop_handlers(deadline=1.5, on_stop=stop_flag)
-    else:
-        install_stop_handlers()
-    try:  # at once: a stop may come at any moment from here on
-        die_with_parent()
-        if args.command == "router":
-            from launch.router import run_router
-
-            run_router(listen=args.listen, log=log, config=args.config)
-            return 0
-        from protocol.bus import CONNECT_TIMEOUT_S, ConnectError, client_session
-        from protocol.keys import Keys
-
-        from launch.security import read_credentials
-
-        from protocol.messages import set_clock_offset
-
-        keys = Keys(args.run)
-        offset = scenario.faults.clock_offset(args.robot if args.command == "agent" else args.command)
-        if offset:
-            log.warning("test double (faults.clock_offset): this process's stamps are %+.1f s off", offset)
-            set_clock_offset(offset)
-        auth = read_credentials(args.auth) if args.auth else None
-        tls = None
-        if args.tls:
-            tls = {"root_ca_certificate": str(args.tls / "ca.pem"), "connect_certificate": str(args.tls / "client.pem"),
-                   "connect_private_key": str(args.tls / "client.key"), "enable_mtls": True}
-        try:
-            session = client_session(args.connect, auth, tls)
-        except ConnectError as error:
-            log.error("cannot reach the router at %s within %.0f s (a wrong password or certificate looks the same): %s",
-                      args.connect, CONNECT_TIMEOUT_S, error)
-            return 1
-        with session:
-            if args.command == "world":
-                from world.process import World, WorldAbort
-
-                world = World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf,
-                              expect=tuple(args.expect))
-                try:
-                    world.run()
-                except WorldAbort as error:
-                    log.error("%s", error)
-                    return 1
-                finally:
-                    if args.timing is not None:
-                        args.timing.write_text(json.dumps(world.timing()) + "\n")
-                log.info("done")
-                return 0
-            if args.command == "agent":
-                from agents.process import Agent, AgentAbort, DuplicateRobot
-
-                if args.robot not in {r.id for r in scenario.robots}:
-                    print(f"fleet agent: --robot {args.robot!r} is not a robot of {scenario.name}", file=sys.stderr)
-                    return 2
-                try:
-                    outcome = Agent(scenario=scenario, robot_id=args.robot, keys=keys, session=session, log=log, mode=args.mode,
-                                    rtf=args.rtf).run()
-                except AgentAbort as error:
-                    log.error("%s", error)
-                    return 1
-                except DuplicateRobot as error:
-                    print(f"fleet agent: {error}", file=sys.stderr)
-                    return 2
-                if args.robot in scenario.faults.ignore_stop:
-                    log.warning("%s; test double: hanging instead of exiting", outcome)
-                    while True:  # a process that will not stop: only SIGKILL ends it
-                        time.sleep(3600)
-                if outcome == "done":
-                    log.info("done")
-                    return 0
-                log.error("%s: stopped commanding, exiting", outcome)
-                return 1
-            from world.recorder import Recorder
-
-            outcome = Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out), stop=stop_flag).run()
-            log.info("recording %s closed (%s)", args.out, outcome)
-            return 0
-    except Stop as stop:
-        log.info("stopped by %s", stop)
-        return 128 + stop.signum
-
-
-def _placed(scenario, flags: list[str]):
-    """The scenario with its placement replaced by --place HOST=ID,ID,... flags."""
-    import dataclasses
-
-    from launch.scenario import parse_placement
-
-    table: dict[str, list[str]] = {}
-    for flag in flags:
-        host, sep, pieces = flag.partition("=")
-        if not sep or not pieces:
-            raise ScenarioError(f"--place {flag}", "must be HOST=ID,ID,...")
-        table.setdefault(host, []).extend(p.strip() for p in pieces.split(","))
-    return dataclasses.replace(scenario, placement=parse_placement(table, {r.id for r in scenario.robots}, where="--place"))
-
-
-def _endpoint_ok(endpoint: str) -> bool:
-    scheme, _, rest = endpoint.partition("/")
-    address, _, port = rest.rpartition(":")
-    return scheme in ("tcp", "tls") and bool(address) and port.isdigit() and 0 < int(port) < 65536
-
-
-def _host(args) -> int:
-    from launch.hostd import run_host
-    from launch.hostkeys import KeyError_
-    from protocol.process import install_stop_handlers, process_logger
-
-    if not _endpoint_ok(args.connect):
-        print(f"fleet host: --connect {args.connect!r} must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT", file=sys.stderr)
-        return 2
-    log = process_logger(f"host-{args.name}")
-    install_stop_handlers(deadline=8.0)  # closing a run stops its pieces (1.5 s), the spawner (1.5 s) and the router
-    try:
-        return run_host(name=args.name, key_path=args.key, connect=args.connect, work=args.work, log=log)
-    except (KeyError_, ValueError) as error:
-        print(f"fleet host: {error}", file=sys.stderr)
-        return 2
-    except Stop as stop:
-        log.info("stopped by %s", stop)
-        return 128 + stop.signum
+COMMANDS = {"check": cmd_check, "run": cmd_run, "keys": cmd_keys, "host": cmd_host, "router": cmd_piece, "world": cmd_piece,
+            "agent": cmd_piece, "record": cmd_piece, "list": cmd_list, "figures": cmd_figures, "montecarlo": cmd_montecarlo,
+            "compare": cmd_compare}
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if args.command == "compare":
-        return _compare(*args.summaries)
-    if args.command == "figures":
-        from launch.figures import write_figures
-
-        try:
-            written = write_figures(args.run_dir, args.out)
-        except ScenarioError as error:
-            print(f"fleet figures: {error}", file=sys.stderr)
-            return 2
-        print("\n".join(str(p) for p in written))
-        return 0
-    if args.command == "keys":
-        from launch.hostkeys import KeyError_, default_key_dir, make_keys
-
-        directory = args.dir or default_key_dir()
-        try:
-            written = make_keys(directory, args.hosts)
-        except KeyError_ as error:
-            print(f"fleet keys: {error}", file=sys.stderr)
-            return 2
-        for path in written:
-            print(f"{path}: copy it to host {path.stem} (mode 0600) and start `fleet host --name {path.stem} --key FILE --connect ...` there")
-        kept = [h for h in args.hosts if directory / f"{h}.host" not in written]
-        if kept:
-            print(f"kept the existing keys of {', '.join(kept)} in {directory}")
-        return 0
-    if args.command == "host":
-        return _host(args)
-    if args.command == "list":
-        from launch.scenario import shipped
-
-        for name, description in shipped():
-            print(f"{name:<28} {description}")
-        return 0
     try:
         if getattr(args, "scenario", None) is not None:
-            from launch.scenario import resolve
-
             args.scenario = str(resolve(args.scenario))
-        if args.command == "montecarlo":
-            return _montecarlo(args)
-        scenario = None if args.command == "router" else load(args.scenario, args.overrides)
-        if args.command == "check":
-            print(f"{args.scenario}: ok ({len(scenario.robots)} robots, {scenario.steps} steps of {scenario.dt})")
-            for robot in scenario.robots:
-                if robot.controller == "dual-mode":
-                    m = robot.mpc
-                    print(f"  robot {robot.id}: X_f = |x_e|_Q <= {m.terminal_radius:g}, terminal law {robot.terminal}, "
-                          f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H) (H = {m.horizon})")
-                if (a := robot.avoid) is not None:
-                    ahead = scenario.gives_way_to(robot.id)
-                    print(f"  robot {robot.id}: avoids robots and obstacles within {a.range:g} (safety radius "
-                          f"{robot.safety_radius:g}, margin {a.margin:g}); gives way to (avoids the predicted paths of) "
-                          f"{', '.join(ahead) or 'nobody'}, avoids the others as they stand")
-            return 0
-        if args.command == "run":
-            if args.in_process:
-                return _in_process(args, scenario)
-            if not args.rtf > 0:
-                print("fleet run: --rtf must be > 0", file=sys.stderr)
-                return 2
-            if args.place:
-                scenario = _placed(scenario, args.place)
-            if scenario.placement and not args.listen:
-                print("fleet run: --listen ENDPOINT is needed to place pieces on other hosts (where they reach this host)", file=sys.stderr)
-                return 2
-            if scenario.placement and args.insecure:
-                print("fleet run: --insecure cannot place pieces on other hosts (their channel needs the host keys)", file=sys.stderr)
-                return 2
-            if args.listen and not _endpoint_ok(args.listen):
-                print(f"fleet run: --listen {args.listen!r} must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT", file=sys.stderr)
-                return 2
-            if args.listen and args.tls != args.listen.startswith("tls/"):
-                print("fleet run: --listen must be tls/... with --tls, and tcp/... without", file=sys.stderr)
-                return 2
-            from launch.hostkeys import KeyError_
-
-            from launch.fleet import run_fleet
-
-            try:
-                return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
-                             rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
-                             secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys)
-            except KeyError_ as error:
-                print(f"fleet run: {error}", file=sys.stderr)
-                return 2
-        return _piece(args, scenario)
+        return COMMANDS[args.command](args)
     except ScenarioError as error:
         print(f"scenario error: {error}", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@
                                                                    Decision: u(k), plan u_hat(.; k+1) (step 2d), telemetry
     fleet/<run>/alive/<role>/<id>/<instance>   liveliness tokens (role: world, robot, recorder)
 
-    fleet/_hosts/<host>/request           launcher -> host daemon    sealed requests (launch/hostkeys.py)
+    fleet/_hosts/<host>/request           launcher -> host daemon    sealed requests (launch/hosts/keys.py)
     fleet/_hosts/<host>/report            host daemon -> launcher    sealed replies and exit reports
     fleet/_hosts/<host>/alive/<instance>  liveliness token of host <host>'s daemon
     fleet/_hosts/launcher/<instance>      liveliness token of the launcher (a daemon stops its pieces without it)

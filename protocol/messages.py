@@ -69,7 +69,7 @@ class Pose(Message):
     poses of the robots j measures (`measured`: its leader's q_i(k), the Algorithm's step 1a
     "measure or receive"; empty for a root) and u_applied, the command the world integrated
     over [t_{k-1}, t_k) (None at k = 0). With collision avoidance, `measured` also holds every
-    other robot within j's sensing reach (launch/scenario.py: Scenario.sensing_reach)."""
+    other robot within j's sensing reach (protocol/scenario: Scenario.sensing_reach)."""
 
     TYPE: ClassVar[str] = "pose"
     robot: str

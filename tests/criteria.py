@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import math
 
+from agents.factory import terminal_law
 from agents.geometry import separation_bearing, wrap
 from agents.sbc import offset_point
-from launch.controllers import terminal_law
 
 
 def sbc_offset_point_errors(scenario, summary, robot_id="j"):

@@ -34,7 +34,8 @@ def cache_dir() -> Path:
     return Path(root) / f"casadi-{ca.__version__}"
 
 
-def _compiler() -> str | None:
+def compiler() -> str | None:
+    """The C compiler to build with, or None (none on the machine, or FLEET_COMPILE=0)."""
     if os.environ.get("FLEET_COMPILE", "1") == "0":
         return None
     return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
@@ -42,8 +43,8 @@ def _compiler() -> str | None:
 
 def compiled(function: ca.Function) -> ca.Function:
     """`function` as compiled machine code (see the module docstring), or itself."""
-    compiler = _compiler()
-    if compiler is None:
+    cc = compiler()
+    if cc is None:
         return function
     name = function.name()
     with tempfile.TemporaryDirectory() as tmp:
@@ -60,7 +61,7 @@ def compiled(function: ca.Function) -> ca.Function:
                 fcntl.flock(lock, fcntl.LOCK_EX)  # one process compiles, the others wait for it
                 if not library.exists():
                     partial = directory / f"{library.name}.{os.getpid()}.tmp"
-                    result = subprocess.run([compiler, *FLAGS, str(source_path), "-o", str(partial), "-lm"],
+                    result = subprocess.run([cc, *FLAGS, str(source_path), "-o", str(partial), "-lm"],
                                             capture_output=True, text=True)
                     if result.returncode != 0:
                         _log.warning("compiling %s failed (%s): using CasADi's virtual machine", name, result.stderr.strip()[-300:])

@@ -53,36 +53,6 @@ def unicycle_step(dt: float) -> ca.Function:
     return ca.Function("unicycle_step", [q, u], [q_next], ["q", "u"], ["q_next"])
 
 
-class NumericStep:
-    """`unicycle_step(dt)` on numbers, through a buffer: step(q, u) -> new (3,) array."""
-
-    def __init__(self, dt: float):
-        self._f = Buffered(unicycle_step(dt))
-
-    def __call__(self, q, u) -> np.ndarray:
-        return self._f(q, u)[0].copy()
-
-
-@functools.lru_cache(maxsize=None)
-def numeric_step(dt: float) -> NumericStep:
-    return NumericStep(dt)
-
-
-class NumericRollout:
-    """`rollout(dt, horizon)` on numbers, through a buffer: (q0 (3,), plan (H, 2)) -> poses (H, 3)."""
-
-    def __init__(self, dt: float, horizon: int):
-        self._f = Buffered(rollout(dt, horizon))
-
-    def __call__(self, q0, plan) -> np.ndarray:
-        return self._f(q0, np.asarray(plan, dtype=np.float64).ravel())[0].reshape(-1, 3).copy()
-
-
-@functools.lru_cache(maxsize=None)
-def numeric_rollout(dt: float, horizon: int) -> NumericRollout:
-    return NumericRollout(dt, horizon)
-
-
 @functools.lru_cache(maxsize=None)
 def rollout(dt: float, horizon: int) -> ca.Function:
     """`Q = rollout(q0, U)`: poses q(1..H) (3 x H) from q0 under inputs U (2 x H)."""

@@ -31,11 +31,11 @@ import time
 import numpy as np
 import zenoh
 
-from launch.scenario import Scenario
 from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejections, Tap
 from protocol.keys import WORLD, Keys
+from protocol.lifecycle import GcWatch, SchedProbe, instance_id, settle_memory
 from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, now_ns
-from protocol.process import GcWatch, SchedProbe, instance_id, settle_memory
+from protocol.scenario import Scenario
 from world.model import step_poses
 
 

@@ -1,0 +1,36 @@
+"""Build robot j's controller from the scenario: the one place that maps configuration to code."""
+
+from __future__ import annotations
+
+from agents.dualmode import MPCController
+from agents.robust import RobustFormationLaw
+from agents.sbc import SeparationBearingLaw
+from agents.script import ScriptController
+from agents.terminal import FeedbackController
+from agents.waypoints import WaypointController
+from protocol.scenario import RobotConfig, Scenario
+
+
+def terminal_law(robot: RobotConfig, dt: float):
+    """The robot's terminal (or stand-alone feedback) law, or None."""
+    law = robot.terminal if robot.controller == "dual-mode" else robot.controller
+    if law == "robust":
+        return RobustFormationLaw(robot.robust, robot.setpoint, dt=dt)
+    if law == "sbc":
+        return SeparationBearingLaw(robot.sbc, robot.setpoint, dt=dt)
+    return None
+
+
+def build_controller(scenario: Scenario, robot_id: str):
+    """A controller with `step(Observation) -> Decision` for robot_id."""
+    robot = scenario.robot(robot_id)
+    dt = scenario.dt
+    if robot.controller == "script":
+        return ScriptController(robot.script, dt=dt, horizon=scenario.plan_length(robot_id))
+    avoidance = {"radius": robot.safety_radius, "obstacles": scenario.obstacles}
+    if robot.controller == "waypoints":
+        return WaypointController(robot.route, start=robot.pose, dt=dt, params=robot.mpc, **avoidance)
+    if robot.controller in ("mpc", "dual-mode"):
+        return MPCController(dt=dt, setpoint=robot.setpoint, params=robot.mpc, terminal_law=terminal_law(robot, dt), **avoidance)
+    return FeedbackController(terminal_law(robot, dt), bounds=robot.limits, dt=dt, horizon=scenario.plan_length(robot_id),
+                              leader_horizon=scenario.plan_length(robot.leader))

@@ -1,0 +1,185 @@
+"""What a scenario is, once read: frozen dataclasses and the questions the fleet asks of them
+(protocol/scenario/parse.py reads and validates the TOML into them)."""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+from agents.avoidance import AvoidParams
+from agents.formation import FormationGraph, SetPoint
+from agents.mpc import MPCParams
+from agents.robust import RobustParams
+from agents.sbc import SBCParams
+from agents.script import Segment
+from agents.types import InputBounds
+from agents.waypoints import Route
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    id: str
+    pose: tuple[float, float, float]
+    controller: str
+    leader: str | None
+    setpoint: SetPoint | None
+    script: tuple[Segment, ...]
+    limits: InputBounds | None
+    mpc: MPCParams | None
+    terminal: str | None  # terminal law of a dual-mode robot
+    robust: RobustParams | None
+    sbc: SBCParams | None
+    safety_radius: float = 3.0  # the robot's safety circle (two robots keep the sum of theirs apart)
+    route: Route | None = None  # a waypoint root's path (controller "waypoints")
+
+    @property
+    def avoid(self) -> AvoidParams | None:
+        """Collision avoidance of this robot's MPC ([safety] avoid = true); None: it avoids nothing."""
+        return None if self.mpc is None else self.mpc.avoid
+
+
+SAFETY_RADIUS = 3.0  # default: the size robots are drawn at (world/recording/writer.py); the paper gives no units
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static circular obstacle: robots keep their safety radius plus `radius` from `center`."""
+
+    center: tuple[float, float]
+    radius: float
+
+
+# the links of the control loop a fault can be injected on: "pose" (world -> robot), "plan" (a
+# leader's decisions as its followers receive them), "cmd" (decisions as the world receives them)
+LINK_FAMILIES = ("pose", "plan", "cmd")
+RESTART_POLICIES = ("never", "on-failure")
+
+
+@dataclass(frozen=True)
+class Link:
+    """Fault injection on one link family: each message is dropped with probability `drop`,
+    else delivered `delay` seconds late (applied by the receiver, seeded)."""
+
+    drop: float = 0.0
+    delay: float = 0.0
+
+
+@dataclass(frozen=True)
+class Stall:
+    """A test double: robot `robot` sleeps `seconds` inside its step `step`."""
+
+    robot: str
+    step: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Faults:
+    seed: int = 0
+    links: tuple[tuple[str, Link], ...] = ()  # (family, Link)
+    stalls: tuple[Stall, ...] = ()
+    ignore_stop: tuple[str, ...] = ()  # test double: these robots' processes ignore SIGINT and SIGTERM and never exit
+    clock_offsets: tuple[tuple[str, float], ...] = ()  # test double: (piece, s) this piece's stamps are off by (a host's clock)
+
+    def clock_offset(self, piece: str) -> float:
+        return dict(self.clock_offsets).get(piece, 0.0)
+
+    def link(self, family: str) -> Link | None:
+        return dict(self.links).get(family)
+
+
+@dataclass(frozen=True)
+class Supervision:
+    restart: str = "never"  # or "on-failure": relaunch an agent that dies
+    max_restarts: int = 3  # at most this many restarts ...
+    window: float = 60.0  # ... within this many seconds, then give up and report
+    rejoin_within: float = 5.0  # s: real time, how long an agent that lost sight of the world waits for it to come back
+
+
+LEAD_STEPS = 3  # see Scenario.sensing_reach
+PIECES = ("world", "recorder")  # what a placement may name besides robot ids
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    dt: float
+    duration: float
+    robots: tuple[RobotConfig, ...]
+    graph: FormationGraph
+    faults: Faults = Faults()
+    supervision: Supervision = Supervision()
+    placement: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (host, pieces): where `fleet run` starts them
+    obstacles: tuple[Obstacle, ...] = ()
+
+    def host_of(self, piece: str) -> str | None:
+        """The host a piece (a robot id, "world" or "recorder") is placed on; None: the launcher's."""
+        return next((host for host, pieces in self.placement if piece in pieces), None)
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def robot(self, robot_id: str) -> RobotConfig:
+        return next(r for r in self.robots if r.id == robot_id)
+
+    def plan_length(self, robot_id: str) -> int:
+        """H of the plans robot_id transmits: its own H for an MPC robot, else the longest H among
+        its followers (1 if it has none)."""
+        robot = self.robot(robot_id)
+        if robot.mpc is not None:
+            return robot.mpc.horizon
+        needs = [self.robot(f).mpc.horizon for f in self.graph.followers_of(robot_id) if self.robot(f).mpc]
+        return max(needs, default=1)
+
+    def gives_way_to(self, robot_id: str) -> tuple[str, ...]:
+        """The robots ranked before robot_id: it avoids their predicted paths (their transmitted
+        plans rolled out); the robots ranked after it it avoids only as they stand (their
+        measured pose, no plan), because they give way to it. Rank: depth in the formation graph
+        (roots first), then the order of [[robots]]. Why: when two robots avoid each other's
+        last plans, both swerve at once and neither prediction holds (two leaders reaching a
+        crossing together swerve alike and still meet: measured 4.50 apart with a safety
+        distance of 6); when only the later-ranked one plans round the other's path, the path
+        it avoids is the one that robot drives (prioritised planning), and the earlier-ranked
+        one still does not run into a robot in its way."""
+        return self._ranked[: self._ranked.index(robot_id)]
+
+    @functools.cached_property
+    def _ranked(self) -> tuple[str, ...]:
+        def depth(rid):
+            leader = self.robot(rid).leader
+            return 0 if leader is None else 1 + depth(leader)
+        order = {r.id: n for n, r in enumerate(self.robots)}
+        return tuple(sorted(order, key=lambda rid: (depth(rid), order[rid])))
+
+    def sensing_reach(self, robot_id: str) -> float | None:
+        """How far the world measures other robots for robot_id (its Pose's `measured`): the
+        sensing range plus LEAD_STEPS steps of two robots closing at the fleet's top speed, so
+        that its agent subscribes to a robot's plans before that robot comes within range.
+        None: the robot avoids nothing (it is sent its leader's pose only)."""
+        avoid = self.robot(robot_id).avoid
+        if avoid is None:
+            return None
+        speeds = [max(abs(r.limits.v_min), abs(r.limits.v_max)) for r in self.robots if r.limits is not None]
+        speeds += [abs(seg.v) for r in self.robots for seg in r.script] + [r.route.speed for r in self.robots if r.route]
+        return avoid.range + LEAD_STEPS * 2 * max(speeds, default=0.0) * self.dt
+
+    def slot_poses(self) -> dict[str, tuple[float, float, float]]:
+        """Each robot's pose on the nominal start: roots as given, each follower at its set point
+        F_ij^d behind its leader's slot, with its leader's heading (leaders first)."""
+        poses: dict[str, tuple[float, float, float]] = {}
+        order = list(self.graph.roots)
+        for rid in order:
+            order.extend(self.graph.followers_of(rid))
+        for rid in order:
+            robot = self.robot(rid)
+            if robot.leader is None:
+                poses[rid] = tuple(robot.pose)
+                continue
+            x, y, theta = poses[robot.leader]
+            dx, dy = robot.setpoint.cartesian
+            c, s = math.cos(theta), math.sin(theta)
+            poses[rid] = (x + c * dx - s * dy, y + s * dx + c * dy, theta)
+        return poses

@@ -1,0 +1,47 @@
+"""`fleet montecarlo` in processes: the worker pool (results independent of the worker count) and
+the command line (tests/unit/test_stability.py has the in-process studies)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+
+from launch.analysis.montecarlo import Draw, run_study
+from protocol.scenario import load_raw
+from tests.support import FLEET, scenario_path
+
+CHAIN = str(scenario_path("paper-c-chain5"))
+
+
+def test_results_do_not_depend_on_the_number_of_workers():
+    raw = load_raw(CHAIN)
+    one = run_study(raw, trials=4, seed=3, draw=Draw(offset=20.0, heading=0.3), workers=1)
+    two = run_study(raw, trials=4, seed=3, draw=Draw(offset=20.0, heading=0.3), workers=2)
+    assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)
+
+
+def test_montecarlo_command_writes_table_json_and_picture(tmp_path):
+    out = tmp_path / "mc"
+    result = subprocess.run([*FLEET, "montecarlo", CHAIN, "--trials", "4", "--seed", "2",
+                             "--workers", "2", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "Lemma checked" in result.stdout and "converged" in result.stdout
+    data = json.loads((out / "montecarlo.json").read_text())
+    assert data["trials"] == 4 and len(data["results"]) == 4
+    assert {row["robot"] for row in data["summary"]} == {"2", "3", "4", "5"}
+    png = (out / "violations.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000  # a drawn figure, not an empty canvas
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--trials", "0"], "--trials"),
+    (["--offset", "-1"], "--offset"),
+    (["--set", "defaults.mpc.invariance_steps=-1"], "invariance_steps"),
+])
+def test_montecarlo_bad_input_exits_2_naming_the_field(args, field):
+    result = subprocess.run([*FLEET, "montecarlo", CHAIN, *args],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert field in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -1,0 +1,97 @@
+"""The recording as a person sees it: Rerun's web viewer on loopback, screenshotted by headless
+Chromium (Debian's package) through the DevTools protocol."""
+
+from __future__ import annotations
+
+import base64
+import json
+import shutil
+import subprocess
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+CHROMIUM = shutil.which("chromium")
+
+
+def _wait_http(url: str, timeout: float) -> bytes:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return urllib.request.urlopen(url, timeout=2).read()
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, timeout: float = 90.0) -> Path:
+    """Open rrd in the web viewer (gRPC, web and DevTools ports on 127.0.0.1) and screenshot it
+    every 2 s until ready(png bytes) or timeout; returns the last screenshot's path. Stops both
+    processes by PID."""
+    import rerun_cli
+    import websocket
+
+    grpc, web, devtools = ports
+    # the viewer binary itself: `.venv/bin/rerun` is a Python wrapper that runs it as a child, and stopping the
+    # wrapper by its PID left the viewer running (found: a dozen orphaned viewers, each taking 15-35% of a core)
+    rerun = Path(rerun_cli.__file__).resolve().parent / "rerun"
+    viewer = subprocess.Popen([str(rerun), str(rrd), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
+                               "--web-viewer-port", str(web)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    browser = None
+    try:
+        _wait_http(f"http://127.0.0.1:{web}/", 30)
+        browser = subprocess.Popen([CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+                                    "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--window-size=1600,1000",
+                                    f"--remote-debugging-port={devtools}", "--remote-debugging-address=127.0.0.1",
+                                    f"--remote-allow-origins=http://127.0.0.1:{devtools}", "about:blank"],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        tabs = json.loads(_wait_http(f"http://127.0.0.1:{devtools}/json", 30))
+        page = next(t for t in tabs if t["type"] == "page")
+        ws = websocket.create_connection(page["webSocketDebuggerUrl"], timeout=60, suppress_origin=True)
+        ids = iter(range(1, 10**6))
+
+        def call(method, **params):
+            n = next(ids)
+            ws.send(json.dumps({"id": n, "method": method, "params": params}))
+            while True:
+                message = json.loads(ws.recv())
+                if message.get("id") == n:
+                    return message
+
+        call("Emulation.setDeviceMetricsOverride", width=1600, height=1000, deviceScaleFactor=1, mobile=False)
+        source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+        call("Page.navigate", url=f"http://127.0.0.1:{web}/?url={source}")
+        deadline = time.monotonic() + timeout
+        while True:
+            time.sleep(2.0)
+            png = base64.b64decode(call("Page.captureScreenshot", format="png")["result"]["data"])
+            out.write_bytes(png)
+            if ready(png) or time.monotonic() > deadline:
+                return out
+    finally:
+        for process in (browser, viewer):
+            if process is not None:
+                process.terminate()
+                try:
+                    process.wait(10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait(5)
+        left = _serving(grpc)
+        assert not left, f"viewer processes left on port {grpc}: {left}"
+
+
+def _serving(port: int) -> list[int]:
+    """PIDs of processes whose command line serves the web viewer on `port` (there should be none)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"--serve-web" in argv and str(port).encode() in argv:
+                found.append(int(entry.name))
+    return found

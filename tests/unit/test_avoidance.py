@@ -1,0 +1,100 @@
+"""Collision avoidance: the distance constraints, the scenarios that need them, each run three ways.
+
+(a) crossing-formations: two chains crossing at right angles behind waypoint roots;
+(b) obstacle-field: a chain behind an avoiding waypoint root through obstacles;
+(c) wedge7-scattered: a seven-robot wedge forming from scattered starts.
+Each with avoidance switched off (the positive control: a pair comes closer than the safety
+distance) and on (no pair does, and the formation re-forms); on, in lockstep over Zenoh
+(bit-identical to the in-process run) and in real time (no pair closer either; at rtf 2, half
+the period of the scenario's dt, so the test takes half the wall time and the deadlines are
+tighter).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.avoidance import AvoidParams, Neighbour, Slots, in_range
+from agents.formation import SetPoint
+from agents.mpc import FormationOCP, MPCParams
+from agents.types import InputBounds
+from protocol.scenario import load
+from tests.support import reference_run, scenario_path
+
+SCENARIOS = ("crossing-formations", "obstacle-field", "wedge7-scattered")
+OFF = ("defaults.safety.avoid=false",)
+
+
+def test_in_range_is_nearest_first_with_ties_by_id():
+    others = {"b": (3.0, 4.0, 0.0), "a": (0.0, 5.0, 0.0), "c": (1.0, 1.0, 0.0), "far": (100.0, 0.0, 0.0), "me": (0.0, 0.0, 0.0)}
+    assert in_range((0.0, 0.0), others, 5.0, exclude="me") == ["c", "a", "b"]
+
+
+def test_the_constraint_is_the_distance_minus_the_radii_and_margin_and_empty_slots_never_bind():
+    bounds = InputBounds(0.0, 50.0, -1.0, 1.0)
+    params = MPCParams(horizon=3, Q=(1.0, 1.0, 10.0), R=(0.001, 0.01), bounds=bounds, avoid=AvoidParams(range=40.0, margin=1.0))
+    ocp = FormationOCP(dt=0.2, setpoint=SetPoint.from_cartesian(-20.0, 0.0), params=params)
+    slots = Slots(params.avoid, 3, 3.0)
+    standing = np.zeros((3, 2))
+    neighbour = Neighbour("n", np.array([10.0, 0.0, 0.0]), standing, 2.0)
+    filled, used = slots.fill((0.0, 0.0), (neighbour,))
+    p = ocp.parameters(np.zeros(3), np.array([20.0, 0.0, 0.0]), standing, filled)
+    assert used == 1
+    assert ocp.evaluate(standing, p)[3] == pytest.approx(10.0 - (3.0 + 2.0 + 1.0))  # both stand still
+    toward = np.array([[10.0, 0.0]] * 3)  # j drives 2 per step toward n: 10 - 6 = 4 after 3 steps, minus 6
+    assert ocp.evaluate(toward, p)[3] == pytest.approx(4.0 - 6.0)
+    empty, none = slots.fill((0.0, 0.0), ())
+    assert none == 0 and ocp.evaluate(toward, ocp.parameters(np.zeros(3), np.array([20.0, 0.0, 0.0]), standing, empty))[3] > 1e5
+
+
+def test_with_nothing_in_range_the_problem_is_the_papers():
+    """Avoidance on, every robot out of range: the chain's commands are the plain problem's."""
+    _, plain, _ = reference_run("paper-c-chain5")
+    _, avoiding, summary = reference_run("paper-c-chain5", ("defaults.safety.avoid=true", "defaults.safety.range=0.5"))
+    assert all(r["avoidance"]["steps"] == {"off": avoiding.steps} for r in list(summary["robots"].values())[1:])
+    assert np.abs(avoiding.inputs - plain.inputs).max() < 1e-6
+
+
+def _reformed(scenario, summary):
+    """The chain criteria of the paper's experiment C, for every follower at the end."""
+    for rid, robot in summary["robots"].items():
+        if robot["leader"] is None:
+            continue
+        err = robot["final_error"]
+        assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
+        assert robot["input_bound_violations"] == 0 and robot["mode_steps"].get("fallback", 0) == 0, (rid, robot["mode_steps"])
+        assert robot["first_terminal_step"] is not None and robot["mode_steps"].get("terminal", 0) > 0, rid
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_without_avoidance_a_pair_comes_closer_than_the_safety_distance(name):
+    _, _, summary = reference_run(name, OFF)
+    assert summary["unsafe_pairs"], name
+    assert all(r["avoidance"] is None for r in summary["robots"].values())
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_with_avoidance_no_pair_comes_closer_and_the_formation_reforms(name):
+    scenario, _, summary = reference_run(name)
+    assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
+    _reformed(scenario, summary)
+    busy = sum(r["avoidance"]["steps"].get("active", 0) for r in summary["robots"].values() if r["avoidance"])
+    assert busy > 0  # the constraints did bind: the scenario exercises them
+
+
+def test_a_robot_in_its_terminal_region_leaves_it_when_its_terminal_path_runs_into_an_obstacle():
+    from launch.analysis.runner import run_in_process
+
+    scenario = load(scenario_path("obstacle-field"))
+    left = []
+
+    def inspect(k, controllers, decisions):
+        left.extend((k, d) for d in decisions if d.status.startswith("left X_f"))
+
+    record = run_in_process(scenario, inspect=inspect)
+    assert left, "no robot left terminal mode"
+    assert all(d.mode != "terminal" and d.clearance >= -1e-3 for _, d in left)
+    assert "terminal" in {m for step in record.modes for m in step}
