@@ -183,53 +183,54 @@ def main(argv=None) -> int:
     scenario = load(args.scenario, ["defaults.mpc.invariance_steps=0"])
     mpc_robots = [r for r in scenario.robots if r.mpc is not None]
 
-    problems: dict[str, list] = {r.id: [] for r in mpc_robots}
-    ours = {r.id: FormationOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, scenario.dt))
-            for r in mpc_robots}
-    record = closed_loop(scenario, lambda r: Recording(ours[r.id], problems[r.id]))
-    cost_ours = closed_loop_cost(scenario, record)
-    baseline = {r.id: OptiIpoptOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, scenario.dt))
+    def solvers(kind, **kw):
+        return {r.id: kind(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, scenario.dt), **kw)
                 for r in mpc_robots}
-    warm = {r.id: OptiIpoptOCP(dt=scenario.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, scenario.dt), warm=True)
-            for r in mpc_robots}
 
-    def solve_all(solvers) -> tuple[list[float], list[float]]:
-        """Every recorded problem, `repeat` times in a row per solver; (times, objectives)."""
-        times, objectives = [], []
-        for rid, items in problems.items():
-            penalty = scenario.robot(rid).mpc.terminal_penalty
-            for p, guess in items:
-                for _ in range(args.repeat):
-                    result = solvers[rid].solve(p=p, guess=guess)
-                    times.append(result.solve_ms)
-                objectives.append(result.cost + penalty * max(result.terminal_excess, 0.0))
-        return times, objectives
-
+    problems: dict[str, list] = {r.id: [] for r in mpc_robots}
+    ours, baseline, warm = solvers(FormationOCP), solvers(OptiIpoptOCP), solvers(OptiIpoptOCP, warm=True)
+    costs = {"ours": closed_loop_cost(scenario, closed_loop(scenario, lambda r: Recording(ours[r.id], problems[r.id])))}
     times, objectives = {}, {}
-    times["ours"], objectives["ours"] = solve_all(ours)
-    times["baseline"], objectives["baseline"] = solve_all(baseline)
+    for name, chosen in (("ours", ours), ("baseline", baseline), ("warm", warm)):
+        times[name], objectives[name] = _solve_all(scenario, problems, chosen, args.repeat)
+    costs["baseline"] = closed_loop_cost(scenario, closed_loop(scenario, lambda r: baseline[r.id]))
+    costs["warm"] = closed_loop_cost(scenario, closed_loop(scenario, lambda r: warm[r.id]))
+    _print_comparison(scenario, problems, times, objectives, costs, repeat=args.repeat)
+    if args.trials:
+        spread(args.scenario, args.trials)
+    _default_problem(args.scenario, args.repeat, paper=_stats(times["ours"]))
+    avoidance_cost(args.repeat)
+    return 0
+
+
+def _solve_all(scenario, problems: dict, solvers: dict, repeat: int) -> tuple[list[float], list[float]]:
+    """Every recorded problem, `repeat` times in a row per solver; (times, objectives)."""
+    times, objectives = [], []
+    for rid, items in problems.items():
+        penalty = scenario.robot(rid).mpc.terminal_penalty
+        for p, guess in items:
+            for _ in range(repeat):
+                result = solvers[rid].solve(p=p, guess=guess)
+                times.append(result.solve_ms)
+            objectives.append(result.cost + penalty * max(result.terminal_excess, 0.0))
+    return times, objectives
+
+
+def _print_comparison(scenario, problems, times, objectives, costs, *, repeat) -> None:
     gap = [a - b for a, b in zip(objectives["ours"], objectives["baseline"])]
-
-    times["warm"], objectives["warm"] = solve_all(warm)
     gap_warm = [a - b for a, b in zip(objectives["ours"], objectives["warm"])]
-
-    record_base = closed_loop(scenario, lambda r: baseline[r.id])
-    cost_base = closed_loop_cost(scenario, record_base)
-    cost_warm = closed_loop_cost(scenario, closed_loop(scenario, lambda r: warm[r.id]))
-
     n = sum(len(v) for v in problems.values())
-    med_o, p99_o = _stats(times["ours"])
-    med_b, p99_b = _stats(times["baseline"])
-    print(f"scenario {scenario.name}: {n} follower MPC problems from the closed loop, each solved {args.repeat}x per solver")
+    (med_o, p99_o), (med_b, p99_b), (med_w, p99_w) = (_stats(times[k]) for k in ("ours", "baseline", "warm"))
+    print(f"scenario {scenario.name}: {n} follower MPC problems from the closed loop, each solved {repeat}x per solver")
     print(f"{'solver':<44} {'median ms':>10} {'p99 ms':>10}")
     print(f"{'Gauss-Newton SQP + daqp, buffered (project)':<44} {med_o:10.3f} {p99_o:10.3f}")
-    med_w, p99_w = _stats(times["warm"])
     print(f"{'Opti + IPOPT, MX, cold start (baseline)':<44} {med_b:10.3f} {p99_b:10.3f}")
     print(f"{'Opti + IPOPT, MX, the same warm start':<44} {med_w:10.3f} {p99_w:10.3f}")
     print(f"speed-up (cold baseline / project): median {med_b / med_o:.1f}x, p99 {p99_b / p99_o:.1f}x; "
           f"(warm / project): median {med_w / med_o:.1f}x, p99 {p99_w / p99_o:.1f}x")
     print(f"per-problem objective, project - cold baseline: median {statistics.median(gap):+.3g}, max {max(gap):+.3g}; "
           f"- warm baseline: median {statistics.median(gap_warm):+.3g}, max {max(gap_warm):+.3g}")
+    cost_ours, cost_base, cost_warm = costs["ours"], costs["baseline"], costs["warm"]
     total_ours, total_base, total_warm = sum(cost_ours.values()), sum(cost_base.values()), sum(cost_warm.values())
     print(f"closed-loop cost sum L(x_e(k+1), u(k)): project {total_ours:.4f}, cold baseline {total_base:.4f} "
           f"(ratio {total_ours / total_base:.4f}), warm baseline {total_warm:.4f} (ratio {total_ours / total_warm:.4f})")
@@ -237,22 +238,23 @@ def main(argv=None) -> int:
         print(f"  robot {rid} (leader {scenario.robot(rid).leader}): project {cost_ours[rid]:.4f}, "
               f"cold {cost_base[rid]:.4f} (ratio {cost_ours[rid] / cost_base[rid]:.4f}), "
               f"warm {cost_warm[rid]:.4f} (ratio {cost_ours[rid] / cost_warm[rid]:.4f})")
-    if args.trials:
-        spread(args.scenario, args.trials)
-    default = load(args.scenario)
+
+
+def _default_problem(path: str, repeat: int, *, paper: tuple[float, float]) -> None:
+    """The project's solver on the scenario's own problem (with its invariance constraints),
+    against `paper`: (median, p99) ms on the paper's problem (7)-(9)."""
+    default = load(path)
     with_invariance: dict[str, list] = {r.id: [] for r in default.robots if r.mpc is not None}
     solvers = {r.id: FormationOCP(dt=default.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, default.dt))
                for r in default.robots if r.mpc is not None}
     cost_default = closed_loop_cost(default, closed_loop(default, lambda r: Recording(solvers[r.id], with_invariance[r.id])))
     timed = [solvers[rid].solve(p=p, guess=g).solve_ms for rid, items in with_invariance.items() for p, g in items
-             for _ in range(args.repeat)]
+             for _ in range(repeat)]
     med_d, p99_d = _stats(timed)
     steps = {r.mpc.invariance_steps for r in default.robots if r.mpc is not None}
     print(f"the project's solver on the default problem (invariance_steps {sorted(steps)}): "
-          f"{len(timed) // args.repeat} problems, median {med_d:.3f} ms, p99 {p99_d:.3f} ms "
-          f"({med_d / med_o:.2f}x / {p99_d / p99_o:.2f}x the paper's problem); closed-loop cost {sum(cost_default.values()):.4f}")
-    avoidance_cost(args.repeat)
-    return 0
+          f"{len(timed) // repeat} problems, median {med_d:.3f} ms, p99 {p99_d:.3f} ms "
+          f"({med_d / paper[0]:.2f}x / {p99_d / paper[1]:.2f}x the paper's problem); closed-loop cost {sum(cost_default.values()):.4f}")
 
 
 AVOIDING = ("crossing-formations", "obstacle-field", "wedge7-scattered")

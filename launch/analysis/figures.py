@@ -44,6 +44,7 @@ def _outline(ax, pose, colour, size: float) -> None:
 
 
 def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
+    """trajectories, errors and inputs (.png and .pdf) of a run directory into `out` (default: it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -53,30 +54,33 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     out = out or run_dir
     out.mkdir(parents=True, exist_ok=True)
     ids = [str(x) for x in trace["robot_ids"]]
-    poses, inputs = trace["poses"], trace["inputs"]
-    K, dt = inputs.shape[0], scenario.dt
-    t = np.arange(K + 1) * dt
-    colours = robot_colours(len(ids)) / 255.0
+    run = {"scenario": scenario, "ids": ids, "poses": trace["poses"], "inputs": trace["inputs"],
+           "t": np.arange(trace["inputs"].shape[0] + 1) * scenario.dt, "colours": robot_colours(len(ids)) / 255.0}
     written = []
-
-    def two_panels(ylabels, title):
-        """Two stacked plots over t, their grid, labels and title; the legend goes on the first."""
-        figure, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-        for ax, label in zip(axes, ylabels):
-            ax.set_ylabel(label)
-            ax.grid(alpha=0.3)
-        axes[1].set_xlabel("t")
-        axes[0].set_title(f"{scenario.name}: {title}")
-        return figure, axes
-
-    def save(figure, name):
+    for name, draw in (("trajectories", _trajectories), ("errors", _errors), ("inputs", _inputs)):
+        figure = draw(plt, **run)
         figure.tight_layout()
         for ext in ("png", "pdf"):
             path = out / f"{name}.{ext}"
             figure.savefig(path, dpi=130)
             written.append(path)
         plt.close(figure)
+    return written
 
+
+def _two_panels(plt, scenario, ylabels, title):
+    """Two stacked plots over t, their grid, labels and title; the legend goes on the first."""
+    figure, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for ax, label in zip(axes, ylabels):
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[1].set_xlabel("t")
+    axes[0].set_title(f"{scenario.name}: {title}")
+    return figure, axes
+
+
+def _trajectories(plt, *, scenario, ids, poses, inputs, t, colours):
+    K, dt = inputs.shape[0], scenario.dt
     figure, ax = plt.subplots(figsize=(9, 6))
     extent = float(np.ptp(poses[:, :, :2].reshape(-1, 2), axis=0).max())
     for n, rid in enumerate(ids):
@@ -89,20 +93,23 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     ax.set_title(f"{scenario.name}: paths, robots at t = " + ", ".join(f"{k * dt:g}" for k in np.linspace(0, K, INSTANTS).astype(int)))
     ax.legend(fontsize=8, ncol=2)
     ax.grid(alpha=0.3)
-    save(figure, "trajectories")
+    return figure
 
-    followers = [(n, r) for n, r in enumerate(scenario.robots) if r.leader is not None]
-    figure, axes = two_panels(("position error |(dx, dy)|", "heading error dtheta (rad)"), "formation errors")
-    for n, robot in followers:
+
+def _errors(plt, *, scenario, ids, poses, inputs, t, colours):
+    figure, axes = _two_panels(plt, scenario, ("position error |(dx, dy)|", "heading error dtheta (rad)"), "formation errors")
+    for n, robot in [(n, r) for n, r in enumerate(scenario.robots) if r.leader is not None]:
         i = ids.index(robot.leader)
-        errors = [formation_errors(poses[k, i], poses[k, n], robot.setpoint.cartesian, robot.setpoint.polar) for k in range(K + 1)]
+        errors = [formation_errors(poses[k, i], poses[k, n], robot.setpoint.cartesian, robot.setpoint.polar) for k in range(len(t))]
         axes[0].plot(t, [np.hypot(e["dx"], e["dy"]) for e in errors], color=colours[n], label=f"robot {robot.id}")
         axes[1].plot(t, [e["dtheta"] for e in errors], color=colours[n])
     axes[0].set_yscale("symlog", linthresh=1e-2)
     axes[0].legend(fontsize=8, ncol=2)
-    save(figure, "errors")
+    return figure
 
-    figure, axes = two_panels(("v (dashed: U)", "w (rad per time unit)"), "inputs against U")
+
+def _inputs(plt, *, scenario, ids, poses, inputs, t, colours):
+    figure, axes = _two_panels(plt, scenario, ("v (dashed: U)", "w (rad per time unit)"), "inputs against U")
     for n, rid in enumerate(ids):
         axes[0].plot(t[:-1], inputs[:, n, 0], color=colours[n], label=f"robot {rid}", linewidth=1.0)
         axes[1].plot(t[:-1], inputs[:, n, 1], color=colours[n], linewidth=1.0)
@@ -113,5 +120,4 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
             for bound in (low, high):
                 ax.axhline(bound, color="black", linestyle="--", linewidth=0.8)
     axes[0].legend(fontsize=8, ncol=3)
-    save(figure, "inputs")
-    return written
+    return figure

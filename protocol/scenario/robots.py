@@ -162,18 +162,46 @@ def robot_config(raw: Any, index: int, defaults: dict) -> RobotConfig:
     limits = _limits(defaults, table, where)
     leader = as_string(table["leader"], f"{where}.leader") if "leader" in table else None
 
-    setpoint = None
+    setpoint = _setpoint(table, where)
+    script, route = _script_or_route(table, where, controller=controller, leader=leader, setpoint=setpoint, limits=limits)
+
+    mpc = terminal = None
+    if controller in ("mpc", "dual-mode", "waypoints"):
+        mpc, terminal = _mpc(defaults, table, where, dual=controller == "dual-mode", limits=limits)
+    law = terminal if controller == "dual-mode" else controller
+    robust = _robust(defaults, table, where) if law == "robust" else None
+    sbc = _sbc(defaults, table, where) if law == "sbc" else None
+    safety, names = merged(defaults, table, "safety", where)
+    radius, field = lookup(safety, names, "radius", f"{where}.safety", SAFETY_RADIUS)
+    radius = positive(as_number(radius, field), field)
+    avoid = _avoid(safety, names, f"{where}.safety")
+    if avoid is not None and mpc is not None:  # only an MPC can avoid; the others are avoided
+        mpc = dataclasses.replace(mpc, avoid=avoid)
+    return RobotConfig(
+        id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
+        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, safety_radius=radius, route=route,
+    )
+
+
+def _setpoint(table: dict, where: str) -> SetPoint | None:
+    """setpoint [dx, dy] or polar_setpoint [l, eta] (Definition 2.2), or None."""
     if "setpoint" in table and "polar_setpoint" in table:
         raise ScenarioError(f"{where}.polar_setpoint", "give either setpoint [dx, dy] or polar_setpoint [l, eta], not both")
     try:
         if "setpoint" in table:
-            setpoint = SetPoint.from_cartesian(*as_vector(table["setpoint"], f"{where}.setpoint", 2), where=f"{where}.setpoint")
-        elif "polar_setpoint" in table:
-            setpoint = SetPoint.from_polar(*as_vector(table["polar_setpoint"], f"{where}.polar_setpoint", 2), where=f"{where}.polar_setpoint")
+            return SetPoint.from_cartesian(*as_vector(table["setpoint"], f"{where}.setpoint", 2), where=f"{where}.setpoint")
+        if "polar_setpoint" in table:
+            return SetPoint.from_polar(*as_vector(table["polar_setpoint"], f"{where}.polar_setpoint", 2), where=f"{where}.polar_setpoint")
     except FormationError as error:
         field, _, message = str(error).partition(": ")
         raise ScenarioError(field, message) from None
+    return None
 
+
+def _script_or_route(table: dict, where: str, *, controller: str, leader: str | None, setpoint: SetPoint | None,
+                     limits: InputBounds | None) -> tuple[tuple[Segment, ...], Route | None]:
+    """A root's script or route, after checking that roots have no leader and followers have a
+    leader and a set point; ((), None) for a follower."""
     for key in ("waypoints", "speed", "gap"):
         if key in table and controller != "waypoints":
             raise ScenarioError(f"{where}.{key}", f"only a waypoint root has {key} (controller is {controller!r})")
@@ -198,23 +226,7 @@ def robot_config(raw: Any, index: int, defaults: dict) -> RobotConfig:
         if setpoint is None:
             raise ScenarioError(f"{where}.setpoint", "missing (a follower needs setpoint [dx, dy] or polar_setpoint [l, eta])")
         script = ()
-
-    mpc = terminal = None
-    if controller in ("mpc", "dual-mode", "waypoints"):
-        mpc, terminal = _mpc(defaults, table, where, dual=controller == "dual-mode", limits=limits)
-    law = terminal if controller == "dual-mode" else controller
-    robust = _robust(defaults, table, where) if law == "robust" else None
-    sbc = _sbc(defaults, table, where) if law == "sbc" else None
-    safety, names = merged(defaults, table, "safety", where)
-    radius, field = lookup(safety, names, "radius", f"{where}.safety", SAFETY_RADIUS)
-    radius = positive(as_number(radius, field), field)
-    avoid = _avoid(safety, names, f"{where}.safety")
-    if avoid is not None and mpc is not None:  # only an MPC can avoid; the others are avoided
-        mpc = dataclasses.replace(mpc, avoid=avoid)
-    return RobotConfig(
-        id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
-        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, safety_radius=radius, route=route,
-    )
+    return script, route
 
 
 def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | None:

@@ -17,31 +17,17 @@ from launch.local.supervisor import free_port
 from protocol.keys import Keys
 from tests.badinput import BIG, bad_payloads
 from tests.fleet.support import (
-    FLEET,
     FleetUnderTest,
     assert_none_left,
     assert_recording_closed,
     read_recording,
     session_as,
+    start_fleet,
     summary_of,
     verify_recording,
 )
-from tests.support import reference_run, scenario_path
+from tests.support import assert_bit_identical, reference_run, wait_run_info
 from world.recording.writer import BATCH, FLUSH_S
-
-
-def start_fleet(run_dir, name, *args):
-    command = [*FLEET, "run", str(scenario_path(name)), "--run-dir", str(run_dir), "--quiet", *args]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def wait_for_run(run_dir, launcher, timeout=60.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while not (run_dir / "run.json").exists():
-        assert launcher.poll() is None, launcher.communicate()
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    return json.loads((run_dir / "run.json").read_text())
 
 
 def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
@@ -53,7 +39,7 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
     launcher = start_fleet(tmp_path, "paper-c-chain5", *overrides)
     sent: dict[str, int] = {}
     try:
-        info = wait_for_run(tmp_path, launcher)
+        info = wait_run_info(tmp_path, launcher)
         keys = Keys(info["run"])
         # a faulty or compromised peer: each key flooded with the credentials allowed to put on it
         sessions = {user: session_as(tmp_path, user, info["router"]) for user in ["world", "observer", *(f"robot-{r}" for r in ids)]}
@@ -66,22 +52,7 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
             while len(seen) < 10:  # the run is under way (step 10)
                 assert launcher.poll() is None and time.monotonic() < deadline
                 time.sleep(0.01)
-            targets = [(keys.pose(r), "pose", r, "world") for r in ids]
-            targets += [(keys.poses, "poses", "world", "world"), (keys.clock, "clock", "world", "world")]
-            targets += [(keys.decision(r), "decision", r, f"robot-{r}") for r in ids]
-            publishers = {key: sessions[user].declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-                          for key, _, _, user in targets}
-            rng = np.random.default_rng(2024)
-            while min(sent.get(key, 0) for key, _, _, _ in targets) < 1000:
-                for key, family, subject, _ in targets:
-                    payloads = bad_payloads(rng, family, subject, rows=len(ids) if family == "poses" else 6)
-                    if sent.get(key, 0) < 40:
-                        payloads += BIG
-                    if family == "decision" and replay:
-                        payloads += [p for k, p in replay[:20] if k == key]  # replayed old messages
-                    for payload in payloads:
-                        publishers[key].put(payload)
-                    sent[key] = sent.get(key, 0) + len(payloads)
+            _flood(keys, ids, sessions, replay, sent)
             flood_done_while_running = launcher.poll() is None
         finally:
             for s in sessions.values():
@@ -96,8 +67,7 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
     summary = summary_of(tmp_path)
     assert summary["complete"] and not any(p["failed"] for p in summary["processes"].values())
     assert all(p["exit"] == "exit code 0" for name, p in summary["processes"].items() if name != "router")
-    for rid, robot in reference["robots"].items():
-        assert summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid  # nothing bad reached a controller
+    assert_bit_identical(summary, reference)  # nothing bad reached a controller
     rejected = summary["rejected_messages"]
     totals: dict[str, int] = {}
     for counts in rejected.values():
@@ -114,6 +84,27 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
 
 
 REALTIME = ("--mode", "realtime", "--set", "scenario.dt=0.1")
+
+
+def _flood(keys: Keys, ids: list[str], sessions: dict, replay: list, sent: dict[str, int]) -> None:
+    """At least 1000 bad payloads of every kind on each key, each put with the credentials
+    allowed to put there (a faulty or compromised peer), replayed old decisions among them."""
+    targets = [(keys.pose(r), "pose", r, "world") for r in ids]
+    targets += [(keys.poses, "poses", "world", "world"), (keys.clock, "clock", "world", "world")]
+    targets += [(keys.decision(r), "decision", r, f"robot-{r}") for r in ids]
+    publishers = {key: sessions[user].declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                  for key, _, _, user in targets}
+    rng = np.random.default_rng(2024)
+    while min(sent.get(key, 0) for key, _, _, _ in targets) < 1000:
+        for key, family, subject, _ in targets:
+            payloads = bad_payloads(rng, family, subject, rows=len(ids) if family == "poses" else 6)
+            if sent.get(key, 0) < 40:
+                payloads += BIG
+            if family == "decision" and replay:
+                payloads += [p for k, p in replay[:20] if k == key]  # replayed old messages
+            for payload in payloads:
+                publishers[key].put(payload)
+            sent[key] = sent.get(key, 0) + len(payloads)
 
 
 def test_a_killed_follower_is_noticed_and_the_run_goes_on(tmp_path):

@@ -25,14 +25,11 @@ from tests.fleet.support import (
     summary_of,
     verify_recording,
 )
-from tests.support import reference_run, scenario_path
+from tests.support import assert_bit_identical, reference_run, scenario_path
 
 
 def assert_same_as_reference(name: str, summary: dict) -> None:
-    _, _, reference = reference_run(name)
-    for rid, robot in reference["robots"].items():
-        assert summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid
-        assert summary["robots"][rid]["final_pose"] == robot["final_pose"], rid
+    assert_bit_identical(summary, reference_run(name)[2])
 
 
 def test_lockstep_chain_is_bit_identical_to_the_in_process_run(chain_run):
@@ -199,7 +196,7 @@ class _LateBus:
 
 @pytest.mark.parametrize("lag", [0.0, 1.0])
 def test_a_world_that_exited_0_is_not_a_failure_while_its_done_is_on_the_way(lag):
-    from launch.local.fleet import Watch
+    from launch.local.watch import Watch
     from protocol.scenario import load
 
     world = _Child("world", 0)
@@ -209,7 +206,7 @@ def test_a_world_that_exited_0_is_not_a_failure_while_its_done_is_on_the_way(lag
 
 
 def test_a_world_that_exited_0_without_done_is_a_failure_after_the_grace(monkeypatch):
-    from launch.local.fleet import Watch
+    from launch.local.watch import Watch
     from protocol.scenario import load
 
     monkeypatch.setattr(Watch, "WORLD_DONE_GRACE", 0.3)

@@ -3,7 +3,6 @@ by headless Chromium, `fleet figures`, and finding shipped scenarios by name."""
 
 import io
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,7 +10,7 @@ import pytest
 from launch.local.supervisor import free_port
 from protocol.scenario import load
 from tests.fleet.viewer import CHROMIUM, screenshots
-from tests.support import scenario_path
+from tests.support import FLEET, scenario_path
 from world.recording.palette import robot_colours
 from world.recording.writer import AVOID_PLOT, PLOTS, blueprint
 
@@ -64,7 +63,7 @@ def test_the_web_viewer_draws_every_robot_in_its_colour(chain_run):
 
 
 def test_fleet_figures_writes_the_papers_kind_of_figures(chain_run):
-    result = subprocess.run([sys.executable, "-m", "launch.cli", "figures", str(chain_run)], capture_output=True, text=True,
+    result = subprocess.run([*FLEET, "figures", str(chain_run)], capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0, result.stderr
     for name in ("trajectories", "errors", "inputs"):

@@ -18,7 +18,7 @@ from protocol.bus import client_session
 from protocol.keys import Keys
 from tests.badinput import template
 from tests.fleet.support import FleetUnderTest, session_as
-from tests.support import reference_run
+from tests.support import assert_bit_identical, reference_run
 
 LONG = ("--set", "scenario.duration=100.0")  # 500 lockstep steps: time to act during the run
 
@@ -79,8 +79,7 @@ def test_a_robot_cannot_put_on_another_robots_keys_or_poses_or_declare_its_token
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
     _, _, reference = reference_run("paper-c-chain5", ("scenario.duration=100.0",))
-    for rid, robot in reference["robots"].items():
-        assert fleet.summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid  # the run's result is unchanged
+    assert_bit_identical(fleet.summary, reference)  # the run's result is unchanged
 
 
 def test_the_observer_receives_everything_and_can_put_nothing(tmp_path):
@@ -137,11 +136,10 @@ def test_tls_listener_refuses_a_client_without_a_valid_certificate(tmp_path):
 
 def test_a_second_robot_3_with_robot_3s_credentials_is_refused_and_sends_nothing(tmp_path):
     import subprocess
-    import sys
 
     import msgpack
 
-    from tests.support import scenario_path
+    from tests.support import FLEET, scenario_path
 
     with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--set", "scenario.duration=12.0") as fleet:
         fleet.wait_step(5)
@@ -149,7 +147,7 @@ def test_a_second_robot_3_with_robot_3s_credentials_is_refused_and_sends_nothing
         steps: list[int] = []
         with session_as(tmp_path, "observer", endpoint) as watcher:
             watcher.declare_subscriber(keys.decision("3"), lambda s: steps.append(msgpack.unpackb(s.payload.to_bytes())["k"]))
-            second = subprocess.run([sys.executable, "-m", "launch.cli", "agent", str(scenario_path("paper-c-chain5")), "--connect",
+            second = subprocess.run([*FLEET, "agent", str(scenario_path("paper-c-chain5")), "--connect",
                                      endpoint, "--run", fleet.info["run"], "--robot", "3", "--mode", "realtime", "--auth",
                                      str(tmp_path / "security" / "robot-3.json")], capture_output=True, text=True, timeout=60)
             rc, err = fleet.finish()

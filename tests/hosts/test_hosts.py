@@ -15,7 +15,7 @@ import pytest
 
 from tests.fleet.support import read_recording, verify_recording
 from tests.hosts.support import FLEET, ROOT, HostedFleet, need_namespaces
-from tests.support import reference_run, scenario_path
+from tests.support import assert_bit_identical, reference_run, scenario_path
 
 PROBE = [sys.executable, "-m", "tests.hosts.probe"]  # run with cwd=ROOT
 CHAIN = str(scenario_path("paper-c-chain5"))
@@ -39,10 +39,7 @@ def test_the_chain_over_three_hosts_in_lockstep_is_bit_identical_to_the_in_proce
     on_b = "world, recorder, robot 3" if "world" in placement["B"] else "robot 3"
     assert f"B: {on_b}" in fleet.err and "C: robot 4, robot 5" in fleet.err  # where each piece ran
     summary = fleet.summary
-    _, _, reference = reference_run("paper-c-chain5")
-    for rid, robot in reference["robots"].items():
-        assert summary["robots"][rid]["cmd_sha256"] == robot["cmd_sha256"], rid
-        assert summary["robots"][rid]["final_pose"] == robot["final_pose"], rid
+    assert_bit_identical(summary, reference_run("paper-c-chain5")[2])
     assert summary["processes"]["agent-3"]["host"] == "B" and summary["processes"]["agent-5"]["host"] == "C"
     assert summary["hosts"]["B"]["pieces"] == placement["B"].split(",") and summary["hosts"]["B"]["unreachable_s"] == []
     assert "done" in (fleet.run_dir / "agent-4.log").read_text()  # the remote log came back
