@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-hosts test bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid profile-fleet soak venv clean
+.PHONY: demo demo-hosts test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -52,8 +52,14 @@ demo-hosts: $(STAMP) $(IPROUTE_STAMP)
 	$(VENV)/bin/fleet compare runs/demo-hosts/summary.json runs/demo-hosts/reference.json
 	$(PY) -m launch.hosts.simulated --run-dir runs/demo-hosts-realtime --mode realtime
 
+# Everything: tests/unit, tests/fleet (processes over loopback), tests/hosts (network namespaces).
 test: $(STAMP) $(CHROMIUM_STAMP) $(IPROUTE_STAMP)
 	$(PY) -m pytest -q
+
+# The edit loop: tests/unit alone (maths, controllers, scenarios, messages, in-process runs; no
+# process is started there).
+test-quick: $(STAMP)
+	$(PY) -m pytest -q -m "not fleet"
 
 bench-solver: $(STAMP)
 	$(PY) -m bench.bench_solver

@@ -2,12 +2,13 @@
 `make demo-hosts`; needs root and iproute2).
 
     with SimulatedHosts(["A", "B", "C"]) as net:
-        net.address("B")                 # 10.77.0.2
+        net.address("B")                 # 198.18.0.2
         net.popen("B", [...])            # a process on host B
         net.cut("B"); net.restore("B")   # B's link down / up
 
 Every host is a namespace of its own (never the root namespace), with its loopback and one
-veth link whose other end is in a bridge namespace of its own; addresses (10.77.0.0/24) exist
+veth link whose other end is in a bridge namespace of its own; addresses (198.18.0.0/24, of the
+benchmarking range 198.18.0.0/15 that RFC 2544 sets aside for tests) exist
 only on those links, so no packet can leave the machine. On exit, or if setting up fails,
 every process still in a namespace is killed (and named in `left_running`), and every
 namespace is deleted, which deletes its links.
@@ -22,7 +23,7 @@ import subprocess
 import time
 from pathlib import Path
 
-SUBNET = "10.77.0"
+SUBNET = "198.18.0"
 
 
 def available() -> str | None:

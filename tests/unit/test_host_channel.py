@@ -81,12 +81,12 @@ def test_the_daemon_counts_and_drops_bad_requests_and_answers_good_ones(keys, tm
 
 BAD_RUNS = {
     "placement without --listen": (["--place", "B=3"], "--listen ENDPOINT is needed"),
-    "an unknown robot placed": (["--place", "B=3,9", "--listen", "tcp/10.0.0.1:7447"], "--place.B: unknown robot '9'"),
-    "a robot placed twice": (["--place", "B=3", "--place", "C=3", "--listen", "tcp/10.0.0.1:7447"], "--place.C"),
-    "no = in --place": (["--place", "B", "--listen", "tcp/10.0.0.1:7447"], "--place B: must be HOST=ID,ID"),
-    "a bad --listen": (["--place", "B=3", "--listen", "10.0.0.1:7447"], "--listen '10.0.0.1:7447' must be"),
-    "tcp --listen with --tls": (["--place", "B=3", "--listen", "tcp/10.0.0.1:7447", "--tls"], "must be tls/"),
-    "insecure placement": (["--place", "B=3", "--listen", "tcp/10.0.0.1:7447", "--insecure"], "--insecure cannot place"),
+    "an unknown robot placed": (["--place", "B=3,9", "--listen", "tcp/198.18.0.10:7447"], "--place.B: unknown robot '9'"),
+    "a robot placed twice": (["--place", "B=3", "--place", "C=3", "--listen", "tcp/198.18.0.10:7447"], "--place.C"),
+    "no = in --place": (["--place", "B", "--listen", "tcp/198.18.0.10:7447"], "--place B: must be HOST=ID,ID"),
+    "a bad --listen": (["--place", "B=3", "--listen", "198.18.0.10:7447"], "--listen '198.18.0.10:7447' must be"),
+    "tcp --listen with --tls": (["--place", "B=3", "--listen", "tcp/198.18.0.10:7447", "--tls"], "must be tls/"),
+    "insecure placement": (["--place", "B=3", "--listen", "tcp/198.18.0.10:7447", "--insecure"], "--insecure cannot place"),
 }
 
 
