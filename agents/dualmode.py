@@ -11,7 +11,7 @@ One step k of the Algorithm, for follower j of leader i:
 2d  u_hat_j(.; k+1) is the Decision's plan, transmitted to j's followers
 At k = 0 both plans are the Algorithm's zeros (agents/plans.py).
 
-Choices where the paper is silent (the README lists them too):
+Choices where the paper is silent (docs/paper.md lists them too):
 - Warm-start safeguard ("suboptimal MPC", Scokaert, Mayne and Rawlings 1999): if the shifted
   plan u_hat_j(.; k) is feasible and cheaper than what the solver returns, it is kept. Then
   J^*(k+1) <= J_hat(k+1) holds by construction, as Lemma 4.3's proof (14) assumes.

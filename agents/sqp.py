@@ -19,7 +19,7 @@ arrays; the QP reads its data straight from the linearisation's outputs, and one
 function (`sqp_step`) reads the QP's answer and returns everything the iteration decides on:
 the step clipped to the box, the predicted decrease, the constraint violation, whether the
 hard QP was infeasible, and the merit of the full step. An iteration is then three calls and a
-few scalar comparisons, with no numpy arithmetic (measured: README "Performance"). Buffered
+few scalar comparisons, with no numpy arithmetic (measured: docs/performance.md). Buffered
 calls give no solver statistics, so the QP's answer is checked here: a non-finite answer is
 a failure.
 """

@@ -1,7 +1,7 @@
 """Thin Zenoh helpers shared by the processes: configurations, sessions, an inbox for the hot
 path, a tap for observers, rejection counting, injected link faults.
 
-Traps this module avoids (measured on these machines, see README "Performance"):
+Traps this module avoids (measured on these machines, see docs/performance.md):
 - a slow callback delays every other subscriber of its session: `Inbox` callbacks only stash
   (key, payload, receive time) for the main loop, and observers (`Tap`) take no callback at all;
 - Zenoh runs a Python callback on a thread of its own per subscriber unless told otherwise
@@ -99,7 +99,7 @@ def _direct(callback):
     Python callback is one Python thread per subscriber, fed by a channel (one more thread
     wake-up per message). Callbacks given here only stash what they receive, so running them in
     place is safe. (Measured on a 64-robot fleet, the two cost the same within the noise:
-    README "Performance".)"""
+    docs/performance.md.)"""
     return zenoh.handlers.Callback(callback, indirect=False)
 
 

@@ -182,7 +182,7 @@ def settle_memory(*, collect: bool = False) -> None:
     """After start-up: move every object made so far to the collector's permanent generation
     (gc.freeze), so the collections of a long run never walk the imported modules and the
     built controllers again (a full collection took 20-50 ms mid-run before, and made a step
-    late: README "Performance"). `collect` first (the spawner does, before it forks)."""
+    late: docs/performance.md). `collect` first (the spawner does, before it forks)."""
     import gc
 
     if collect:

@@ -5,7 +5,7 @@ compiler builds it once into a cache that every process of the machine shares (k
 SHA-256 of the source and the flags), and `casadi.external` loads it. The C code performs the
 graph's operations one by one, in order, in IEEE double precision (no fast-math, no fused
 multiply-add), so it returns what CasADi's virtual machine returns, bit for bit (tested), at a
-tenth of the time for the SQP's linearisation (measured: README "Performance"). Without a C
+tenth of the time for the SQP's linearisation (measured: docs/performance.md). Without a C
 compiler, or with FLEET_COMPILE=0, it returns f itself (the virtual machine).
 
 `Buffered(f)` calls f through `Function.buffer()` on fixed numpy arrays.

@@ -1,4 +1,4 @@
-"""The run summary (README, "Summary JSON"): the same schema for every way of running a scenario.
+"""The run summary (docs/scenarios.md, "Summary JSON"): the same schema for every way of running a scenario.
 
 Lemma 4.3 is checked on the recorded run for every dual-mode follower, at every step k where
 the MPC ran at k and k+1 (mode "mpc" both times), apart for the steps where its leader kept

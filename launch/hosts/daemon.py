@@ -144,8 +144,10 @@ class HostDaemon:
             time.sleep(0.05)
         held = self._attach(local)
         deadline = time.monotonic() + 5.0  # the new token seen on the launcher's router before the old one goes
-        while (not any(r.ok is not None for r in self._direct.liveliness().get(self._token_key, timeout=0.5))
-               and time.monotonic() < deadline):
+        while not any(r.ok is not None for r in self._direct.liveliness().get(self._token_key, timeout=0.5)):
+            if time.monotonic() > deadline:
+                self.log.warning("this daemon's new token was not seen on the launcher's router within 5 s; moving anyway")
+                break
             time.sleep(0.02)
         for declaration in self._held:
             declaration.undeclare()

@@ -1,4 +1,4 @@
-"""Per-run credentials and the router's access control (README "Failure behaviour and security").
+"""Per-run credentials and the router's access control (docs/failures.md).
 
 For each run the launcher makes one Zenoh user per robot (`robot-<id>`), one for the world,
 one for the recorder, one for itself and a read-only `observer`, with random passwords, and a
@@ -108,7 +108,7 @@ def access_control(run: str, users: dict[str, list[str]], *, hosts: list[str] = 
         for host in hosts:
             own = f"{HOST_CONTROL}/{host}"
             rules += [rule(f"host-{host}-in", ["ingress"], ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
-                           [f"{own}/request", f"{HOST_CONTROL}/launcher/**"]),
+                           [f"{own}/request", f"{own}/alive/**", f"{HOST_CONTROL}/launcher/**"]),
                       rule(f"host-{host}-report", ["ingress"], ["put"], [f"{own}/report"]),
                       rule(f"host-{host}-token", ["ingress"], ["liveliness_token"], [f"{own}/alive/**"]),
                       rule(f"host-{host}-out", ["egress"], ["put", "declare_subscriber", "liveliness_token", "reply"],

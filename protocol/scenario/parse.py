@@ -1,6 +1,6 @@
 """Scenario files: TOML read strictly into the frozen dataclasses of protocol/scenario/model.py.
 
-Layout (README "Scenario format" has the full reference):
+Layout (docs/scenarios.md has the full reference):
 
     [scenario]         name, description, dt, duration
     [defaults.limits]  v = [min, max], w = [min, max]        the input set U

@@ -10,7 +10,7 @@ import pytest
 
 from launch.local.supervisor import free_port
 from protocol.scenario import load
-from tests.fleet.support import read_recording, run_fleet
+from tests.fleet.support import read_events, read_recording, run_fleet
 from tests.support import assert_bit_identical, reference_run, scenario_path, summary_of
 
 SCENARIOS = ("crossing-formations", "obstacle-field", "wedge7-scattered")
@@ -38,7 +38,7 @@ def test_with_avoidance_lockstep_over_zenoh_is_bit_identical_to_in_process(name,
     assert any(watched.values())  # and some did
     if name == "crossing-formations":  # the recording: who gave way, and the separation plot
         frame = read_recording(tmp_path / "run.rrd", free_port())
-        events = [text for row in frame["/events:TextLog:text"].dropna() for text in row]
+        events = read_events(tmp_path / "run.rrd")
         assert any(e.startswith("robot b1 gives way (near") and "a1" in e for e in events), events[:20]
         separation = np.concatenate([np.asarray(row.tolist(), dtype=float) for row in frame["/safety/separation:Scalars:scalars"].dropna()])
         assert np.nanmin(separation) >= 0.0 and np.isfinite(separation).any()

@@ -1,4 +1,4 @@
-"""Faults and bad input, over loopback with real processes (README "Failure behaviour and security")."""
+"""Faults and bad input, over loopback with real processes (docs/failures.md)."""
 
 from __future__ import annotations
 

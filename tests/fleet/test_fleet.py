@@ -20,6 +20,7 @@ from tests.fleet.support import (
     assert_none_left,
     assert_recording_closed,
     child_pids,
+    read_events,
     read_recording,
     run_fleet,
     summary_of,
@@ -61,8 +62,7 @@ def test_the_recording_verifies_and_holds_every_step(chain_run):
         assert len(errors) == K + 1 and all(len(row) == N - 1 for row in errors), name
     frame_poses = frame["/frame/robots:Arrows2D:origins"].dropna()  # the root's frame: the root at the origin
     assert len(frame_poses) == K + 1 and np.allclose(np.array(list(frame_poses.iloc[-1]))[0], 0.0, atol=1e-4)
-    events = frame["/events:TextLog:text"].dropna()
-    texts = [t for row in events for t in row]
+    texts = read_events(path)
     assert any("enters X_f" in t for t in texts) and any(t.startswith("done at step") for t in texts)
     assert any("mpc -> terminal" in t or "relaxed -> terminal" in t for t in texts)
     assert not any(" lost" in t for t in texts), [t for t in texts if " lost" in t]  # the robots leave on the final poses: no loss

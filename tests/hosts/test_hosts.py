@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.fleet.support import read_recording, verify_recording
+from tests.fleet.support import read_events, verify_recording
 from tests.hosts.support import FLEET, ROOT, HostedFleet, need_namespaces
 from tests.support import assert_bit_identical, reference_run, scenario_path
 
@@ -39,6 +39,8 @@ def test_the_chain_over_three_hosts_in_lockstep_is_bit_identical_to_the_in_proce
     on_b = "world, recorder, robot 3" if "world" in placement["B"] else "robot 3"
     assert f"B: {on_b}" in fleet.err and "C: robot 4, robot 5" in fleet.err  # where each piece ran
     summary = fleet.summary
+    for host in placement:  # each daemon moved its channel to its host's router at once (its new token seen)
+        assert "not seen on the launcher's router" not in (tmp_path / f"daemon-{host}.log").read_text(), host
     assert_bit_identical(summary, reference_run("paper-c-chain5")[2])
     assert summary["processes"]["agent-3"]["host"] == "B" and summary["processes"]["agent-5"]["host"] == "C"
     assert summary["hosts"]["B"]["pieces"] == placement["B"].split(",") and summary["hosts"]["B"]["unreachable_s"] == []
@@ -131,16 +133,9 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
         error = summary["robots"][rid]["final_error"]
         assert abs(error["l"]) < 0.5 and abs(error["eta"]) < 0.05, (rid, error)
     assert summary["robots"]["2"]["missing_telemetry"] == 0  # host A's robots never noticed
-    events = _events(fleet.run_dir / "run.rrd")
+    events = read_events(fleet.run_dir / "run.rrd")
     assert any(e.startswith("robot 3 lost: its liveliness token vanished") for e in events), events
     assert any(e.startswith("robot 3 back (instance B-") for e in events), events
-
-
-def _events(path: Path) -> list[str]:
-    from launch.local.supervisor import free_port
-
-    frame = read_recording(path, free_port())
-    return [text for row in frame["/events:TextLog:text"].dropna() for text in row]
 
 
 def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_reported_as_not_rejoining(tmp_path):
@@ -163,7 +158,7 @@ def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_re
     assert abs(error["l"]) < 0.5 and abs(error["eta"]) < 0.05, error  # host A's follower kept formation ...
     assert summary["robots"]["2"]["missing_telemetry"] == 0  # ... and never missed a step
     assert summary["complete"]  # every pose and command of the run came in
-    events = _events(fleet.run_dir / "run.rrd")
+    events = read_events(fleet.run_dir / "run.rrd")
     assert any(e.startswith("robot 3 lost") for e in events) and not any(e.startswith("robot 3 back") for e in events), events
 
 

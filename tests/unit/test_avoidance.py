@@ -1,13 +1,11 @@
-"""Collision avoidance: the distance constraints, the scenarios that need them, each run three ways.
+"""Collision avoidance in process: the distance constraints and the scenarios that need them.
 
 (a) crossing-formations: two chains crossing at right angles behind waypoint roots;
 (b) obstacle-field: a chain behind an avoiding waypoint root through obstacles;
 (c) wedge7-scattered: a seven-robot wedge forming from scattered starts.
 Each with avoidance switched off (the positive control: a pair comes closer than the safety
-distance) and on (no pair does, and the formation re-forms); on, in lockstep over Zenoh
-(bit-identical to the in-process run) and in real time (no pair closer either; at rtf 2, half
-the period of the scenario's dt, so the test takes half the wall time and the deadlines are
-tighter).
+distance) and on (no pair does, and the formation re-forms). tests/fleet/test_avoidance.py runs
+them in lockstep over Zenoh (bit-identical to the in-process run) and in real time.
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ once; robots in the scenario's order):
                   rejected messages, the end; on the sim_time timeline
 Timelines: sim_time (the step's t; the blueprint opens on it) and wall_time.
 
-Cost (measured, README "Performance"): one rr.log per entity and step costs 25-850 us from
+Cost (measured, docs/performance.md): one rr.log per entity and step costs 25-850 us from
 Python; columns with numpy partition lengths cost ~20 us per entity and step. Memory: every
 chunk written adds an entry to the index that rerun keeps for the file's footer (~1-2 KB), so
 the recorder writes few, large chunks: a batch is sent every BATCH steps or FLUSH_S seconds,
