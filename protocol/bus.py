@@ -200,17 +200,25 @@ class Tap:
                 yield key, sample.payload.to_bytes(), (stamp.get_time_as_ntp64().as_nanos() if stamp is not None else time.time_ns())
 
 
-def decode_observed(keys: Keys, robot_ids, key: str, payload: bytes, rows: dict[str, int]):
+def decode_observed(keys: Keys, robot_ids, key: str, payload: bytes, rows: dict[str, int],
+                   rejections: Rejections | None = None):
     """For observers of a whole run (launcher, recorder): (family, subject, message) of a data
-    message on one of the run's keys about one of its robots, None for any other key; raises
-    MessageError for a bad message. rows: "poses" -> N, robot -> its plan length."""
+    message on one of the run's keys about one of its robots, None for any other key. A bad
+    message raises MessageError, or with `rejections` is counted there and gives None.
+    rows: "poses" -> N, robot -> its plan length."""
     parsed = keys.parse(key)
     if parsed is None:
         return None
     family, subject = parsed
     if family in ("pose", "decision") and subject not in robot_ids:
         return None
-    message: Message = decode(payload, expect=family, subject=subject, rows=rows.get(family if family == "poses" else subject))
+    try:
+        message: Message = decode(payload, expect=family, subject=subject, rows=rows.get(family if family == "poses" else subject))
+    except MessageError as error:
+        if rejections is None:
+            raise
+        rejections.add(error, key)
+        return None
     return family, subject, message
 
 

@@ -10,7 +10,6 @@ import numpy as np
 from launch.analysis.runner import RunRecord
 from protocol.bus import Rejections, Tap, decode_observed
 from protocol.keys import Keys
-from protocol.messages import MessageError
 from protocol.scenario import Scenario
 
 
@@ -55,11 +54,7 @@ class BusRecord:
             self._handle(key, payload)
 
     def _handle(self, key, payload) -> None:
-        try:
-            observed = decode_observed(self.keys, self.ids, key, payload, self.rows)
-        except MessageError as error:
-            self.rejections.add(error, key)
-            return
+        observed = decode_observed(self.keys, self.ids, key, payload, self.rows, self.rejections)
         if observed is None:
             return
         family, subject, message = observed

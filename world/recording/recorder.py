@@ -18,7 +18,6 @@ import numpy as np
 from protocol.bus import APPEARED, Inbox, Rejections, Tap, decode_observed
 from protocol.keys import Keys
 from protocol.lifecycle import StopFlag, instance_id, settle_memory
-from protocol.messages import MessageError
 from protocol.scenario import Scenario
 from world.recording.writer import Recording
 
@@ -56,11 +55,7 @@ class Recorder:
 
     # ------------------------------------------------------------ intake
     def _handle(self, key: str, payload: bytes) -> None:
-        try:
-            observed = decode_observed(self.keys, self.ids, key, payload, self.rows)
-        except MessageError as error:
-            self.rejections.add(error, key)
-            return
+        observed = decode_observed(self.keys, self.ids, key, payload, self.rows, self.rejections)
         if observed is None:
             return
         family, subject, message = observed
