@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-hosts test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid profile-fleet soak venv clean
+.PHONY: demo demo-hosts test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -73,6 +73,10 @@ bench-fleet-quick: $(STAMP)
 # 20 robots with collision avoidance on (sensing range 45: each robot has 2-4 neighbours in range)
 bench-fleet-avoid: $(STAMP)
 	$(PY) -m bench.bench_fleet --sizes 20 --avoid 45 --out runs/bench-fleet-avoid.json
+
+# long chains in one process (20 and 64 robots) and the demo chain's inputs: chatter, errors down the chain
+bench-chains: $(STAMP)
+	$(PY) -m bench.bench_chains $(ARGS)
 
 # where a robot-step's CPU goes (py-spy and /proc); ARGS="--robots 64 --mode realtime"
 profile-fleet: $(STAMP)

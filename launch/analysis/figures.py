@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.geometry import formation_errors
+from launch.analysis.smoothness import jump_steps
 from protocol.scenario import ScenarioError, load
 from world.recording.palette import robot_colours
 
@@ -109,10 +110,12 @@ def _errors(plt, *, scenario, ids, poses, inputs, t, colours):
 
 
 def _inputs(plt, *, scenario, ids, poses, inputs, t, colours):
-    figure, axes = _two_panels(plt, scenario, ("v (dashed: U)", "w (rad per time unit)"), "inputs against U")
+    figure, axes = _two_panels(plt, scenario, ("v (dashed: U)", "w (rad per time unit; x: a jump)"), "inputs against U")
     for n, rid in enumerate(ids):
         axes[0].plot(t[:-1], inputs[:, n, 0], color=colours[n], label=f"robot {rid}", linewidth=1.0)
         axes[1].plot(t[:-1], inputs[:, n, 1], color=colours[n], linewidth=1.0)
+        jumps = jump_steps(inputs[:, n, 1], scenario.robot(rid).limits)  # more than half of U's width in one step
+        axes[1].plot(t[jumps], inputs[jumps, n, 1], linestyle="none", marker="x", markersize=5, color=colours[n])
     limited = [r.limits for r in scenario.robots if r.limits is not None]
     if limited:
         b = limited[0]

@@ -31,6 +31,7 @@ import numpy as np
 from agents.dualmode import MPCController
 from agents.mpc import FormationOCP, stage_cost
 from launch.analysis.runner import run_in_process
+from launch.analysis.smoothness import string_gains
 from launch.analysis.summary import LemmaStep, lemma_steps, robot_summary, separation
 from protocol.scenario import parse
 
@@ -124,6 +125,7 @@ def run_trial(raw: dict) -> dict:
 def summarise_trial(scenario, record, captured) -> dict:
     robots = {}
     apart, _ = separation(scenario, record)
+    gains = string_gains(scenario, record.poses, record.robot_ids)
     for robot in scenario.robots:
         if robot.leader is None:
             continue
@@ -148,6 +150,8 @@ def summarise_trial(scenario, record, captured) -> dict:
             "lemma_failures": bad,
             "min_separation": min(apart[robot.id]["min_distance"].values(), default=None),  # to any robot or obstacle
             "unsafe_steps": sum(apart[robot.id]["steps_unsafe"].values()),
+            **{key: summary["smoothness"][key] for key in ("tv_v_per_time", "tv_w_per_time", "w_jumps", "w_sign_changes")},
+            "string_gain": gains[robot.id]["string_gain"],
         }
     return robots
 
@@ -218,14 +222,25 @@ def table(results: list[dict]) -> list[dict]:
             "solver_failures": sum(p["solver_failures"] for p in per), "failures_by_link": links,
             "trials_unsafe": sum(p["unsafe_steps"] > 0 for p in per),
             "min_separation": min((p["min_separation"] for p in per if p["min_separation"] is not None), default=None),
+            **{key: _spread([p[key] for p in per]) for key in ("tv_v_per_time", "tv_w_per_time", "w_jumps", "w_sign_changes", "string_gain")},
         })
     return rows
+
+
+def _spread(values: list) -> dict | None:
+    """{"median", "max"} of the defined values over the trials, or None."""
+    defined = [v for v in values if v is not None]
+    return {"median": float(np.median(defined)), "max": float(max(defined))} if defined else None
+
+
+def _med_max(spread: dict | None, digits: int) -> str:
+    return "-" if spread is None else f"{spread['median']:.{digits}f}/{spread['max']:.{digits}f}"
 
 
 def format_table(rows: list[dict]) -> str:
     head = (f"{'robot':>5} {'leader':>10} {'converged':>9} {'X_f at med/max':>14} {'Lemma checked':>13} {'viol':>5} "
             f"{'trials':>6} {'worst':>9}  {'leader changed plan':>19}  {'U viol':>6} {'fallback':>8} {'unsafe':>6} {'min sep':>7}"
-            f"  failures by link")
+            f" {'w jumps':>9} {'TV w/t':>11} {'string gain':>11}  failures by link")
     lines = [head]
     for r in rows:
         entry = f"{r['first_terminal_step']['median']:.0f}/{r['first_terminal_step']['max']}" if r["first_terminal_step"] else "-"
@@ -235,7 +250,8 @@ def format_table(rows: list[dict]) -> str:
         lines.append(f"{r['robot']:>5} {r['leader'] + ' ' + r['leader_controller'][:6]:>10} {r['converged']:>4}/{r['trials']:<4} "
                      f"{entry:>14} {r['lemma_checked']:>13} {r['lemma_violations']:>5} {r['trials_with_violations']:>6} {worst:>9}  "
                      f"{changed:>19}  {r['input_bound_violations']:>6} {r['solver_failures']:>8} {r['trials_unsafe']:>6} "
-                     f"{'-' if r['min_separation'] is None else format(r['min_separation'], '.2f'):>7}  {links}")
+                     f"{'-' if r['min_separation'] is None else format(r['min_separation'], '.2f'):>7} "
+                     f"{_med_max(r['w_jumps'], 0):>9} {_med_max(r['tv_w_per_time'], 2):>11} {_med_max(r['string_gain'], 2):>11}  {links}")
     seen = sorted({link.split(" (")[0] for r in rows for link in r["failures_by_link"]})
     lines += [f"  {link}: {FAILURES[link]}" for link in seen]
     return "\n".join(lines)

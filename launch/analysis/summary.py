@@ -25,6 +25,7 @@ from agents.factory import build_controller
 from agents.geometry import cartesian_error, formation_errors
 from agents.mpc import stage_cost
 from launch.analysis.runner import RunRecord
+from launch.analysis.smoothness import formation_string_gain, input_measures, string_gains
 from protocol.scenario import Scenario
 
 LYAPUNOV_RTOL = 1e-9
@@ -171,6 +172,7 @@ def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
         "lyapunov_leader_changed_plan": None if lyap is None else lyap["leader_changed_plan"],
         "lyapunov_avoiding": None if lyap is None else lyap["avoiding"],
         "avoidance": avoidance_summary(record, j) if robot.avoid is not None else None,
+        "smoothness": input_measures(inputs, modes, robot.limits, scenario.dt),
         "solve_ms": _stats(solve),
         "cmd_sha256": cmd_sha256(inputs),
     }
@@ -208,6 +210,9 @@ def build_summary(scenario: Scenario, record: RunRecord, *, mode: str) -> dict:
     per_robot, unsafe = separation(scenario, record)
     for rid, entry in per_robot.items():
         robots[rid]["separation"] = entry
+    gains = string_gains(scenario, record.poses, record.robot_ids)
+    for rid, entry in gains.items():
+        robots[rid]["string"] = entry
     return {
         "scenario": scenario.name,
         "mode": mode,
@@ -217,6 +222,7 @@ def build_summary(scenario: Scenario, record: RunRecord, *, mode: str) -> dict:
         "wall_time": record.wall_time,
         "robots": robots,
         "unsafe_pairs": unsafe,
+        "string_gain": formation_string_gain(gains),
     }
 
 
@@ -226,7 +232,7 @@ def format_summary(summary: dict) -> str:
         f"{summary['scenario']} ({summary['mode']}): {summary['steps']} steps of {summary['dt']} = "
         f"{summary['sim_time']:.1f} sim time in {summary['wall_time']:.2f} s wall",
         f"{'robot':>6} {'leader':>6} {'controller':>16} {'dx':>8} {'dy':>8} {'dtheta':>8} {'l':>8} {'eta':>8}"
-        f"  {'first X_f':>9} {'U viol':>6} {'Lyap':>7} {'solve ms med/p99':>17}  modes",
+        f"  {'first X_f':>9} {'U viol':>6} {'Lyap':>7} {'solve ms med/p99':>17} {'w jumps/TV':>11}  modes",
     ]
     for rid, r in summary["robots"].items():
         e = r["final_error"]
@@ -234,6 +240,8 @@ def format_summary(summary: dict) -> str:
         solve = f"{r['solve_ms']['median']:.3f}/{r['solve_ms']['p99']:.3f}" if r["solve_ms"] else "-"
         lyap = "-" if r["lyapunov_violations"] is None else f"{r['lyapunov_violations']}/{r['lyapunov_checked']}"
         modes = ", ".join(f"{m} {n}" for m, n in sorted(r["mode_steps"].items()))
+        smooth = r["smoothness"]
+        chatter = f"{'-' if smooth['w_jumps'] is None else smooth['w_jumps']}/{smooth['tv_w_per_time']:.3f}"
         if (avoid := r.get("avoidance")) is not None:
             busy = {w: n for w, n in avoid["steps"].items() if w in ("active", "relaxed")}
             modes += "; avoiding " + (", ".join(f"{w} {n}" for w, n in sorted(busy.items())) or "never")
@@ -241,8 +249,14 @@ def format_summary(summary: dict) -> str:
                 modes += f" (worst {avoid['min_clearance']:.2f})"
         lines.append(
             f"{rid:>6} {r['leader'] or '-':>6} {r['controller']:>16} {errors}  {str(r['first_terminal_step'] if r['first_terminal_step'] is not None else '-'):>9}"
-            f" {str(r['input_bound_violations'] if r['input_bound_violations'] is not None else '-'):>6} {lyap:>7} {solve:>17}  {modes}"
+            f" {str(r['input_bound_violations'] if r['input_bound_violations'] is not None else '-'):>6} {lyap:>7} {solve:>17}"
+            f" {chatter:>11}  {modes}"
         )
+    if (gain := summary.get("string_gain")) is not None:
+        peaks = ", ".join(f"{rid} {r['string']['string_gain']:.2f}" for rid, r in summary["robots"].items()
+                          if r.get("string") and r["string"]["string_gain"] is not None)
+        lines.append(f"string gain (peak position error after the root's first manoeuvre / the first follower's): "
+                     f"max {gain['max']:.2f} (robot {gain['robot']}); {peaks}")
     unsafe = summary.get("unsafe_pairs") or []
     lines.append("closer than the safety distance: " + ("none" if not unsafe else f"{len(unsafe)} pairs"))
     for pair in unsafe[:10]:
