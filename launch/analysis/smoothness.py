@@ -81,7 +81,7 @@ def string_gains(scenario: Scenario, poses: np.ndarray, ids: tuple[str, ...]) ->
         root = _ancestors(scenario, robot.id)[-1]
         start = first_manoeuvre(scenario, root)
         peak = None
-        if start is not None:
+        if start is not None and start < len(poses):  # (a run stopped before the manoeuvre has no peak)
             i, j = ids.index(robot.leader), ids.index(robot.id)
             errors = [cartesian_error(poses[k, i], poses[k, j], robot.setpoint.cartesian) for k in range(start, len(poses))]
             peak = float(max(np.hypot(e[0], e[1]) for e in errors))

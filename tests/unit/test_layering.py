@@ -25,7 +25,7 @@ CONFINED = {
     "zenoh": ("protocol.bus", "agents.process", "world.process", "launch.hosts.daemon", "launch.hosts.remote",
               "bench.profile_fleet"),
     "rerun": ("world.recording.writer",),
-    "matplotlib": ("launch.analysis",),
+    "matplotlib": ("launch.analysis", "bench"),
 }
 
 

@@ -56,6 +56,14 @@ def test_the_string_gain_is_each_followers_peak_error_after_the_roots_first_turn
     assert "w jumps/TV" in table_text and f"max {gains[worst]['string_gain']:.2f} (robot {worst})" in table_text
 
 
+def test_a_run_stopped_before_the_first_manoeuvre_has_no_string_gain_and_still_a_summary():
+    scenario, record, _ = reference_run("paper-c-chain5")
+    short = string_gains(scenario, record.poses[:40], record.robot_ids)  # stopped at step 39, the turn is at 50
+    assert all(g["peak_error"] is None and g["string_gain"] is None and g["from_step"] == 50 for g in short.values())
+    stopped = input_measures(record.inputs[:1, 1], ["mpc"], U, dt=0.2)  # one step: nothing to vary yet
+    assert stopped["w_jumps"] == 0 and stopped["tv_w_per_time"] == 0.0
+
+
 def test_no_string_gain_behind_a_root_that_is_not_scripted():
     scenario, record, summary = reference_run("obstacle-field")  # a waypoint root
     assert summary["string_gain"] is None
