@@ -1,12 +1,16 @@
-"""Where the chatter of the demo chain's w comes from: the robust law (12) re-evaluated on a run.
+"""Where the chatter of w comes from: the terminal laws re-evaluated on a run, unsaturated.
 
     python -m bench.chatter [--robot 5] [--from 30] [--to 40] [--out runs/chatter.png]
 
-paper-c-chain5 runs in process; then, at every step k, the robust terminal law of each
-follower is evaluated on what it would see there (its leader's and its own pose at k, its v
-applied at k-1, its error at k-1), unsaturated, and its w split into the terms of (12): with
-g fixed, w_j is linear in the right-hand side h v_j^2 - 2 K e' - K^2 e - beta1 tanh(e / eps),
-so each term's share of w is exact. Printed per follower, over the steps in terminal mode: how
+paper-c-chain5 (robust law) and wedge7-sbc (SBC law) run in process; then, at every step k,
+each follower's terminal law is evaluated on what it would see there, unsaturated, and its w
+split exactly into the terms of its equation:
+- the robust law (12), on the leader's and its own pose at k, its v applied at k-1 and its
+  error at k-1: with g fixed, w_j is linear in the right-hand side
+  h v_j^2 - 2 K e' - K^2 e - beta1 tanh(e / eps);
+- the SBC law (10), on the poses at k and the leader's transmitted input u_hat_i(k; k):
+  w_j = (s sin(gamma) + l b cos(gamma) + l w_i cos(gamma) + v_i sin(theta_i - theta_j)) / d,
+  s = k1 (l^d - l), b = k2 (eta^d - eta), a sum of four terms. Printed per follower, over the steps in terminal mode: how
 often the law's w lies outside U (|w| > w_max), how often it changes sign from one step to the
 next, and the median size of each term's share; the figure shows one episode of one robot: the
 law's w against U and the w applied, and the polar errors e = [l^d - l, eta^d - eta] it sees.
@@ -20,13 +24,17 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from agents.factory import terminal_law
 from agents.geometry import polar_error, separation_bearing, wrap
 from agents.robust import error_dynamics
+from agents.sbc import offset_point
 from launch.analysis.runner import run_in_process
 from protocol.scenario import load
 
 SCENARIO = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
 TERMS = ("h v^2", "-2 K e'", "-K^2 e", "-beta1 tanh(e/eps)")
+SBC_TERMS = ("k1 e_l sin(g)/d", "k2 e_eta l cos(g)/d", "l w_i cos(g)/d", "v_i sin(dtheta)/d")
+SBC_SCENARIO = SCENARIO.parent / "wedge7-sbc.toml"
 
 
 def law_terms(params, dt: float):
@@ -44,6 +52,32 @@ def law_terms(params, dt: float):
     det = g[0][0] * g[1][1] - g[0][1] * g[1][0]
     w = ca.vertcat(*[(g[0][0] * r[1] - g[1][0] * r[0]) / det for r in rhs])
     return ca.Function("robust_terms", [q_i, q_j, v_prev, e_prev, setpoint], [w, e, e_dot])
+
+
+def sbc_terms(params):
+    """A CasADi function (q_i, q_j, u_i, setpoint) -> the four terms of the SBC law's w (10)."""
+    q_i, q_j, u_i, setpoint = ca.SX.sym("q_i", 3), ca.SX.sym("q_j", 3), ca.SX.sym("u_i", 2), ca.SX.sym("sp", 2)
+    d = params.d
+    l_ij, eta_ij = separation_bearing(q_i, offset_point(q_j, d))
+    gamma = eta_ij + q_i[2] - q_j[2]
+    terms = [params.k1 * (setpoint[0] - l_ij) * ca.sin(gamma) / d,
+             l_ij * params.k2 * wrap(setpoint[1] - eta_ij) * ca.cos(gamma) / d,
+             l_ij * u_i[1] * ca.cos(gamma) / d, u_i[0] * ca.sin(q_i[2] - q_j[2]) / d]
+    return ca.Function("sbc_terms", [q_i, q_j, u_i, setpoint], [ca.vertcat(*terms)])
+
+
+def evaluate_sbc(scenario, record, rid: str) -> dict:
+    """Per step k >= 1 of SBC follower rid: each term's w and the law's w (their sum)."""
+    robot = scenario.robot(rid)
+    law = terminal_law(robot, scenario.dt)
+    f = sbc_terms(robot.sbc)
+    ids = record.robot_ids
+    i, j = ids.index(robot.leader), ids.index(rid)
+    terms = [np.array(f(record.poses[k, i], record.poses[k, j], record.plans[k - 1][i][0], law.setpoint)).ravel()
+             for k in range(1, record.steps)]
+    out = {"terms": np.array(terms), "k": np.arange(1, record.steps)}
+    out["w_law"] = out["terms"].sum(axis=1)
+    return out
 
 
 def evaluate(scenario, record, rid: str) -> dict:
@@ -66,20 +100,20 @@ def evaluate(scenario, record, rid: str) -> dict:
     return out
 
 
-def report(scenario, record) -> None:
+def report(scenario, record, law: str) -> None:
     w_max = scenario.robots[1].limits.w_max
-    print(f"{'robot':>5} {'terminal steps':>14} {'law w outside U':>15} {'law w sign flips':>16}   median |w| of each term: "
-          + ", ".join(TERMS))
+    print(f"{scenario.name}, the {law} law: {'robot':>5} {'terminal steps':>14} {'law w outside U':>15} {'law w sign flips':>16}"
+          "   median |w| of each term: " + ", ".join(TERMS if law == "robust" else SBC_TERMS))
     for robot in scenario.robots:
-        if robot.controller != "dual-mode" or robot.terminal != "robust":
+        if robot.controller != "dual-mode" or robot.terminal != law:
             continue
         n = record.robot_ids.index(robot.id)
-        data = evaluate(scenario, record, robot.id)
+        data = (evaluate if law == "robust" else evaluate_sbc)(scenario, record, robot.id)
         terminal = np.array([record.modes[k][n] == "terminal" for k in data["k"]])
         w = data["w_law"][terminal]
         flips = int(np.sum(w[1:] * w[:-1] < 0))
         shares = np.median(np.abs(data["terms"][terminal]), axis=0)
-        print(f"{robot.id:>5} {terminal.sum():>14} {int(np.sum(np.abs(w) > w_max)):>15} {flips:>16}   "
+        print(f"{'':>{len(scenario.name) + len(law) + 10}}{robot.id:>5} {terminal.sum():>14} {int(np.sum(np.abs(w) > w_max)):>15} {flips:>16}   "
               + ", ".join(f"{x:.3f}" for x in shares))
 
 
@@ -130,7 +164,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     scenario = load(SCENARIO)
     record = run_in_process(scenario)
-    report(scenario, record)
+    report(scenario, record, "robust")
+    sbc = load(SBC_SCENARIO)
+    report(sbc, run_in_process(sbc), "sbc")
     picture(scenario, record, args.robot, args.t0, args.t1, args.out)
     print(f"figure: {args.out}")
     return 0
