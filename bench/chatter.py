@@ -12,7 +12,8 @@ split exactly into the terms of its equation:
   w_j = (s sin(gamma) + l b cos(gamma) + l w_i cos(gamma) + v_i sin(theta_i - theta_j)) / d,
   s = k1 (l^d - l), b = k2 (eta^d - eta), a sum of four terms. Printed per follower, over the steps in terminal mode: how
 often the law's w lies outside U (|w| > w_max), how often it changes sign from one step to the
-next, and the median size of each term's share; the figure shows one episode of one robot: the
+next, and the median size of each term's share; then each follower's w jumps by the modes of
+the two steps they join (inside a law, or a switch); the figure shows one episode of one robot: the
 law's w against U and the w applied, and the polar errors e = [l^d - l, eta^d - eta] it sees.
 """
 
@@ -29,6 +30,7 @@ from agents.geometry import polar_error, separation_bearing, wrap
 from agents.robust import error_dynamics
 from agents.sbc import offset_point
 from launch.analysis.runner import run_in_process
+from launch.analysis.smoothness import jump_steps
 from protocol.scenario import load
 
 SCENARIO = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
@@ -117,6 +119,20 @@ def report(scenario, record, law: str) -> None:
               + ", ".join(f"{x:.3f}" for x in shares))
 
 
+def jumps_by_mode(scenario, record) -> None:
+    """Each follower's w jumps by the modes of the two steps they join: within a law, or a switch."""
+    for n, rid in enumerate(record.robot_ids):
+        robot = scenario.robot(rid)
+        if robot.leader is None:
+            continue
+        kinds: dict[str, int] = {}
+        for k in jump_steps(record.inputs[:, n, 1], robot.limits):
+            before, after = record.modes[k - 1][n], record.modes[k][n]
+            kind = f"within {after}" if before == after else f"{before} -> {after}"
+            kinds[kind] = kinds.get(kind, 0) + 1
+        print(f"  robot {rid}: {sum(kinds.values())} w jumps: " + ", ".join(f"{kind} {n}" for kind, n in sorted(kinds.items())))
+
+
 def picture(scenario, record, rid: str, t0: float, t1: float, path: Path) -> None:
     import matplotlib
 
@@ -165,8 +181,11 @@ def main(argv=None) -> int:
     scenario = load(SCENARIO)
     record = run_in_process(scenario)
     report(scenario, record, "robust")
+    jumps_by_mode(scenario, record)
     sbc = load(SBC_SCENARIO)
-    report(sbc, run_in_process(sbc), "sbc")
+    sbc_record = run_in_process(sbc)
+    report(sbc, sbc_record, "sbc")
+    jumps_by_mode(sbc, sbc_record)
     picture(scenario, record, args.robot, args.t0, args.t1, args.out)
     print(f"figure: {args.out}")
     return 0
