@@ -10,11 +10,12 @@ split exactly into the terms of its equation:
   h v_j^2 - 2 K e' - K^2 e - beta1 tanh(e / eps);
 - the SBC law (10), on the poses at k and the leader's transmitted input u_hat_i(k; k):
   w_j = (s sin(gamma) + l b cos(gamma) + l w_i cos(gamma) + v_i sin(theta_i - theta_j)) / d,
-  s = k1 (l^d - l), b = k2 (eta^d - eta), a sum of four terms. Printed per follower, over the steps in terminal mode: how
-often the law's w lies outside U (|w| > w_max), how often it changes sign from one step to the
-next, and the median size of each term's share; then each follower's w jumps by the modes of
-the two steps they join (inside a law, or a switch); the figure shows one episode of one robot: the
-law's w against U and the w applied, and the polar errors e = [l^d - l, eta^d - eta] it sees.
+  s = k1 (l^d - l), b = k2 (eta^d - eta), a sum of four terms.
+Printed per follower, over the steps in terminal mode: how often the law's w lies outside U
+(|w| > w_max), how often it changes sign from one step to the next, and the median size of
+each term's share; then each follower's w jumps by the modes of the two steps they join
+(inside a law, or a switch). The figure shows one episode of one robot of paper-c-chain5: the
+law's w against U and the w applied, each term's share, and the polar errors it sees.
 """
 
 from __future__ import annotations
