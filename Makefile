@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-hosts test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains profile-fleet soak venv clean
+.PHONY: demo demo-hosts test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -77,6 +77,10 @@ bench-fleet-avoid: $(STAMP)
 # long chains in one process (20 and 64 robots) and the demo chain's inputs: chatter, errors down the chain
 bench-chains: $(STAMP)
 	$(PY) -m bench.bench_chains $(ARGS)
+
+# where the chatter comes from: the terminal laws re-evaluated unsaturated, their w split into terms (runs/chatter.png)
+bench-chatter: $(STAMP)
+	$(PY) -m bench.chatter $(ARGS)
 
 # where a robot-step's CPU goes (py-spy and /proc); ARGS="--robots 64 --mode realtime"
 profile-fleet: $(STAMP)

@@ -1,6 +1,6 @@
 """Where the chatter of w comes from: the terminal laws re-evaluated on a run, unsaturated.
 
-    python -m bench.chatter [--robot 5] [--from 30] [--to 40] [--out runs/chatter.png]
+    make bench-chatter    (python -m bench.chatter [--robot 5] [--from 30] [--to 40] [--out runs/chatter.png])
 
 paper-c-chain5 (robust law) and wedge7-sbc (SBC law) run in process; then, at every step k,
 each follower's terminal law is evaluated on what it would see there, unsaturated, and its w
