@@ -13,7 +13,7 @@ Eq. (12) sets e'' = -2 K e' - K^2 e - beta1 sgn(e), K = diag(k1, k2):
 
     u = g^-1 ( h v_j^2 - 2 K e' - K^2 e - beta1 sgn(e) ).
 
-Corrections to the extracted text (checked by tests/test_controllers_math.py against finite
+Corrections to the extracted text (checked by tests/unit/test_controllers_math.py against finite
 differences of the model): the damping term is -2 K e' (the text reads -2 K e), and the
 second entry of h carries a factor 2 that the text drops.
 

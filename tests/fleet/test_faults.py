@@ -163,7 +163,7 @@ def test_a_restarted_agent_rejoins_and_its_follower_returns_to_normal(tmp_path):
 @pytest.mark.parametrize("victim", ["world", "router"])
 def test_losing_the_world_or_the_router_stops_every_agent(tmp_path, victim):
     # rejoin_within = 0: an agent gives up on the world at once (by default it waits 5 s for a cut
-    # network to return, and the launcher stops it first: tests/test_hosts.py shows the rejoin)
+    # network to return, and the launcher stops it first: tests/hosts/test_hosts.py shows the rejoin)
     with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0",
                         "--set", "supervision.rejoin_within=0.0") as fleet:
         fleet.wait_step(30)

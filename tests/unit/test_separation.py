@@ -1,6 +1,6 @@
 """Separation: the summary's distances between robots and to obstacles, and the steps closer
 than the safety distance (the sum of the safety radii). crossing-formations with avoidance off is
-the positive control: its two formations drive through each other (tests/test_avoidance.py has
+the positive control: its two formations drive through each other (tests/unit/test_avoidance.py has
 the runs with avoidance on)."""
 
 from __future__ import annotations
