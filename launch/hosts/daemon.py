@@ -76,6 +76,7 @@ class HostDaemon:
         self.run: HostedRun | None = None
         self.rejected = 0
         self._seq_out = 0
+        self._deferred: list[dict] | None = None  # reports held while the channel moves back (_close)
         self._last_seq: dict[str, int] = {}
         self._handled: dict[str, set[int]] = {}
         self._launchers: set[str] = set()
@@ -181,6 +182,9 @@ class HostDaemon:
                     self._local, self._launchers = None, set()
                     self._direct = self._open_session()
                     self._held = self._attach(self._direct)
+                    deferred, self._deferred = self._deferred or [], None
+                    for message in deferred:  # the last run's reports and its close reply
+                        self._say(message)
         finally:
             if self.run is not None:
                 self._close("the daemon stops")
@@ -199,6 +203,9 @@ class HostDaemon:
         self._wake.set()
 
     def _say(self, message: dict) -> None:
+        if self._deferred is not None:  # held for the daemon's own session (_close)
+            self._deferred.append(message)
+            return
         self._seq_out += 1
         self.pub.put(self.key.seal(FROM_HOST, {**message, "seq": self._seq_out, "host": self.name}))
 
@@ -281,9 +288,13 @@ class HostDaemon:
         self._report_exits()
 
     def _close(self, why: str, reply: dict | None = None) -> None:
-        """Stop the run's pieces, report their exits (and answer `reply`) while the channel,
-        which goes through the host's router, is still there; then stop the router."""
+        """Stop the run's pieces, report their exits and answer `reply`; then stop the router.
+        While the channel goes through the host's router, the reports and the reply wait until it
+        is back on this daemon's own session (`serve`): put just before the router stopped, the
+        reply was lost in 2 of 6 runs measured, and the launcher waited out its 15 s for it."""
         run = self.run
+        if reply is not None and self._direct is None:
+            self._deferred = []
         children = run.supervisor.children
         pieces = [c for c in children if c.name not in ("router", "spawner", "recorder")]
         run.supervisor.stop(pieces, grace=1.5)

@@ -41,6 +41,7 @@ def test_the_chain_over_three_hosts_in_lockstep_is_bit_identical_to_the_in_proce
     summary = fleet.summary
     for host in placement:  # each daemon moved its channel to its host's router at once (its new token seen)
         assert "not seen on the launcher's router" not in (tmp_path / f"daemon-{host}.log").read_text(), host
+    assert "did not answer" not in fleet.err  # every host's reply to 'close' came (it was lost in 1 of 3 runs)
     assert_bit_identical(summary, reference_run("paper-c-chain5")[2])
     assert summary["processes"]["agent-3"]["host"] == "B" and summary["processes"]["agent-5"]["host"] == "C"
     assert summary["hosts"]["B"]["pieces"] == placement["B"].split(",") and summary["hosts"]["B"]["unreachable_s"] == []
