@@ -23,12 +23,16 @@ def scenario_path(name: str) -> Path:
     return SCENARIOS / f"{name}.toml"
 
 
+def run_summarised(scenario):
+    """(scenario, record, summary) of an in-process run."""
+    record = run_in_process(scenario)
+    return scenario, record, build_summary(scenario, record, mode="in-process")
+
+
 @functools.lru_cache(maxsize=None)
 def reference_run(name: str, overrides: tuple[str, ...] = ()):
     """(scenario, record, summary) of the in-process reference run of a shipped scenario (once per session)."""
-    scenario = load(scenario_path(name), list(overrides))
-    record = run_in_process(scenario)
-    return scenario, record, build_summary(scenario, record, mode="in-process")
+    return run_summarised(load(scenario_path(name), list(overrides)))
 
 
 def two_robot_raw(*, follower: dict, script=((20.0, 0.0, 30.0),), dt=0.05, duration=30.0, defaults=None) -> dict:

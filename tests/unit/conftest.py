@@ -9,9 +9,8 @@ import subprocess
 
 import pytest
 
-from launch.analysis.runner import run_in_process
-from launch.analysis.summary import build_summary
 from protocol.scenario import parse
+from tests.support import run_summarised
 from world import buffered
 
 
@@ -35,9 +34,4 @@ def no_processes(monkeypatch):
 
 @pytest.fixture
 def run_raw():
-    def run(raw: dict):
-        scenario = parse(raw)
-        record = run_in_process(scenario)
-        return scenario, record, build_summary(scenario, record, mode="in-process")
-
-    return run
+    return lambda raw: run_summarised(parse(raw))
