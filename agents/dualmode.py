@@ -42,7 +42,7 @@ import numpy as np
 from agents.avoidance import Slots
 from agents.formation import SetPoint
 from agents.geometry import cartesian_error
-from agents.mpc import FormationOCP, MPCParams, OCPResult, q_norm2
+from agents.mpc import FormationOCP, MPCParams, OCPResult, terminal_measure
 from agents.plans import initial_plan, shift_plan
 from agents.terminal import TerminalFunctions
 from agents.types import Decision, Observation
@@ -77,7 +77,7 @@ class MPCController:
 
     def in_terminal_region(self, x_e) -> bool:
         r = self.params.terminal_radius
-        return r is not None and float(q_norm2(x_e, self.params.Q)) <= r * r
+        return r is not None and float(terminal_measure(x_e, self.params)) <= r * r
 
     def step(self, obs: Observation) -> Decision:
         q_i, q_j = obs.leader_pose, obs.pose

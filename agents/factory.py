@@ -7,6 +7,7 @@ from agents.robust import RobustFormationLaw
 from agents.sbc import SeparationBearingLaw
 from agents.script import ScriptController
 from agents.terminal import FeedbackController
+from agents.tracking import SlotTrackingLaw
 from agents.waypoints import WaypointController
 from protocol.scenario import RobotConfig, Scenario
 
@@ -18,6 +19,8 @@ def terminal_law(robot: RobotConfig, dt: float):
         return RobustFormationLaw(robot.robust, robot.setpoint, dt=dt)
     if law == "sbc":
         return SeparationBearingLaw(robot.sbc, robot.setpoint, dt=dt)
+    if law == "tracking":
+        return SlotTrackingLaw(robot.tracking, robot.setpoint, dt=dt)
     return None
 
 

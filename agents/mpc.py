@@ -41,7 +41,7 @@ import numpy as np
 
 from agents.avoidance import AvoidParams, Slots, gaps
 from agents.formation import SetPoint
-from agents.geometry import cartesian_error
+from agents.geometry import cartesian_error, ops
 from agents.sqp import GaussNewtonSQP
 from agents.terminal import terminal_closed_loop
 from agents.types import InputBounds
@@ -55,12 +55,13 @@ class MPCParams:
     Q: tuple[float, float, float]  # diagonal of Q
     R: tuple[float, float]  # diagonal of R
     bounds: InputBounds
-    terminal_radius: float | None = None  # r of X_f in the Q-norm; None: conventional MPC
+    terminal_radius: float | None = None  # r of X_f (see terminal_residual); None: conventional MPC
     terminal_band: float = 1.0  # width (Q-norm) over which lambda ramps from 0 to 1
     terminal_penalty: float = 1e4  # rho of the exact L1 penalty on the terminal constraint
     max_iter: int = 30
     invariance_steps: int = 0  # M: the terminal law's predicted closed loop stays in X_f for M steps after x(k+H)
     avoid: AvoidParams | None = None  # collision avoidance (agents/avoidance.py); None: the paper's problem
+    terminal_shape: tuple[float, float] | None = None  # (d, beta) of the slot-tracking law's X_f (agents/invariance.py); None: the Q-ball
 
 
 def switch_root(x_norm2, r: float, band: float):
@@ -72,15 +73,31 @@ def switch_root(x_norm2, r: float, band: float):
     return s * ca.sqrt(3.0 - 2.0 * s)
 
 
-def q_norm2(x_e, Q):
-    return Q[0] * x_e[0] ** 2 + Q[1] * x_e[1] ** 2 + Q[2] * x_e[2] ** 2
+def terminal_residual(x_e, params: MPCParams) -> list:
+    """t(x_e) with X_f = { x_e : |t(x_e)|^2 <= r^2 }: the paper's ball sqrt(Q) x_e, or with a
+    terminal shape (d, beta) the slot-tracking law's set [E (the offset point's error in the
+    leader's frame), beta d dtheta] (agents/invariance.py), on numbers or symbols."""
+    if params.terminal_shape is None:
+        return [math.sqrt(q) * x_e[n] for n, q in enumerate(params.Q)]
+    return shape_residual(x_e, *params.terminal_shape)
+
+
+def shape_residual(x_e, d: float, beta: float) -> list:
+    """[E_x, E_y, beta d dtheta], E = [e_x + d (1 - cos dtheta), e_y + d sin dtheta]."""
+    m = ops(x_e[2]) if not isinstance(x_e, np.ndarray) else np
+    return [x_e[0] + d * (1.0 - m.cos(x_e[2])), x_e[1] + d * m.sin(x_e[2]), beta * d * x_e[2]]
+
+
+def terminal_measure(x_e, params: MPCParams):
+    """|t(x_e)|^2 (X_f: <= r^2)."""
+    return sum(t * t for t in terminal_residual(x_e, params))
 
 
 def stage_root(x_e, params: MPCParams):
     """sqrt(lambda(x_e)); 1 without X_f (conventional MPC)."""
     if params.terminal_radius is None:
         return 1.0
-    return switch_root(q_norm2(x_e, params.Q), params.terminal_radius, params.terminal_band)
+    return switch_root(terminal_measure(x_e, params), params.terminal_radius, params.terminal_band)
 
 
 def stage_residual(x_e, u, params: MPCParams):
@@ -110,7 +127,7 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
         x_e = ca.vertcat(*cartesian_error(Q_i[:, m], Q_j[:, m], (xy[0], xy[1])))
         errors.append(x_e)
         residuals.append(stage_residual(x_e, U[:, m], params))
-    weighted = lambda x_e: ca.vertcat(*[math.sqrt(q) * x_e[n] for n, q in enumerate(params.Q)])  # noqa: E731
+    weighted = lambda x_e: ca.vertcat(*terminal_residual(x_e, params))  # noqa: E731
     terminals = [weighted(errors[-1])]
     if law is not None and params.invariance_steps > 0:
         before_i = Q_i[:, H - 2] if H > 1 else q_i
@@ -205,7 +222,7 @@ class FormationOCP:
                 raise ValueError("invariance_steps > 0 needs the terminal law")
         else:
             law = None
-        key = (dt, params, None if law is None else (type(law), law.params, law.dt))
+        key = (dt, params, None if law is None else law.cache_key)
         if key not in _PROBLEMS:  # one per process for every follower with this dt, H, Q, R, U, X_f (and law)
             _PROBLEMS[key] = _build(dt, params, law)
         self._scale, self._evaluate, self._solver = _PROBLEMS[key]

@@ -39,6 +39,11 @@ class TerminalLaw:
     setpoint: np.ndarray
     dt: float
 
+    @property
+    def cache_key(self) -> tuple:
+        """What the law's compiled functions depend on besides the set point (an argument)."""
+        return type(self), self.params, self.dt
+
     @functools.cached_property
     def _numeric(self):
         q_i, q_j, u_i, u = ca.SX.sym("q_i", 3), ca.SX.sym("q_j", 3), ca.SX.sym("u_i", 2), ca.SX.sym("u", 2)
@@ -80,7 +85,7 @@ def terminal_closed_loop(law: TerminalLaw, bounds: InputBounds | None, q_i, q_j,
 def _functions(law: TerminalLaw, bounds: InputBounds | None, horizon: int, leader_horizon: int) -> tuple[Buffered, ...]:
     """The compiled functions (see the module docstring), shared by every follower of this
     process with the same law, gains, U, dt and horizons (the set point is an argument)."""
-    key = (type(law), law.params, law.dt, bounds, horizon, leader_horizon)
+    key = (law.cache_key, bounds, horizon, leader_horizon)
     if key not in _FUNCTIONS:
         _FUNCTIONS[key] = _build(law, bounds, horizon, leader_horizon)
     return _FUNCTIONS[key]

@@ -4,11 +4,15 @@
 
 Chains of paper-c-chain5's robots, gains and U behind its scripted root: follower j starts at
 (-20 (j - 1) + a, b) with heading c, a uniform in [-6, -1], b in [-3, 3], c in [-0.08, 0.08]
-(seeded). Each chain runs in process (no messaging) with the scenario's settings and with the
-paper's terminal constraint alone (`invariance_steps = 0`), in the same run:
+(seeded). Each chain runs in process (no messaging) with the scenario's settings (the
+slot-tracking terminal law, X_f computed, (9) alone) and with the paper's robust law (12) as
+terminal law (its ball X_f, invariance_steps = 10: the method before the tracking law), in the
+same run:
 
-    chain20   20 robots, dt = 0.2, 60 s (the root's last 20 s straight)
-    chain64   64 robots, dt = 0.1, 30 s
+    chain20       20 robots, dt = 0.2, 60 s (the root's last 20 s straight)
+    chain64       64 robots, dt = 0.1, 30 s
+    chain64-long  64 robots, dt = 0.1, 100 s (the scenario's settings only): time for the root's
+                  last turn to travel down the chain (63 links of 20 at speed 30 take 42 s)
 
 Printed per run: the followers' relaxed steps (min / median / max), the final position error
 |(dx, dy)| (median / max), the followers over 0.5 at the end, the median total variation of w
@@ -33,7 +37,9 @@ from launch.analysis.summary import build_summary
 from protocol.scenario import load, parse
 
 TEMPLATE = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
-CHAINS = {"chain20": (20, 0.2, 60.0), "chain64": (64, 0.1, 30.0)}
+CHAINS = {"chain20": (20, 0.2, 60.0), "chain64": (64, 0.1, 30.0), "chain64-long": (64, 0.1, 100.0)}
+PAPER = {"terminal": "robust", "invariance_steps": 10}
+SETTINGS = (("scenario's", None), ("paper's robust, M=10", PAPER))
 
 
 def long_chain(n: int, dt: float, duration: float, rng: np.random.Generator, overrides: dict | None = None) -> dict:
@@ -41,6 +47,9 @@ def long_chain(n: int, dt: float, duration: float, rng: np.random.Generator, ove
     raw = tomllib.loads(TEMPLATE.read_text())
     raw["scenario"].update(name=f"chain{n}", duration=duration, dt=dt)
     root, template = raw["robots"][0], raw["robots"][1]
+    scripted = sum(segment[2] for segment in root["script"])
+    if duration > scripted:  # the root drives on straight (a script stops the robot at its end)
+        root = {**root, "script": [*root["script"], [root["script"][-1][0], 0.0, duration - scripted]]}
     robots = [root]
     for j in range(2, n + 1):
         a, b, c = rng.uniform(-6.0, -1.0), rng.uniform(-3.0, 3.0), rng.uniform(-0.08, 0.08)
@@ -66,8 +75,8 @@ def chain_figures(summary: dict) -> dict:
     }
 
 
-def demo_figures() -> dict:
-    scenario = load(TEMPLATE)
+def demo_figures(overrides: dict | None = None) -> dict:
+    scenario = load(TEMPLATE, [f"defaults.mpc.{k}={v!r}".replace("'", '"') for k, v in (overrides or {}).items()])
     summary = build_summary(scenario, run_in_process(scenario), mode="in-process")
     robots = {rid: {key: r["smoothness"][key] for key in ("w_jumps", "w_jumps_terminal", "tv_w_per_time")}
               for rid, r in summary["robots"].items()}
@@ -79,16 +88,16 @@ def demo_figures() -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--quick", action="store_true", help="chain20 only")
+    parser.add_argument("--quick", action="store_true", help="chain20 and the demo chain only")
     parser.add_argument("--out", type=Path, default=Path("runs") / "bench-chains.json")
     args = parser.parse_args(argv)
     results = {"seed": args.seed, "chains": {}}
-    print(f"{'chain':<8} {'settings':<22} {'relaxed min/med/max':>20} {'final err med/max':>18} {'>0.5':>5} "
+    print(f"{'chain':<12} {'settings':<22} {'relaxed min/med/max':>20} {'final err med/max':>18} {'>0.5':>5} "
           f"{'TV w/t med':>10} {'w jumps med/max':>15} {'string gain':>16} {'wall s':>7}")
     for name, (n, dt, duration) in CHAINS.items():
         if args.quick and name != "chain20":
             continue
-        for label, overrides in (("scenario's", None), ("invariance_steps = 0", {"invariance_steps": 0})):
+        for label, overrides in SETTINGS[:1] if name.endswith("-long") else SETTINGS:
             rng = np.random.default_rng(args.seed)  # the same starts for both settings
             scenario = parse(long_chain(n, dt, duration, rng, overrides))
             started = time.perf_counter()
@@ -98,15 +107,16 @@ def main(argv=None) -> int:
             results["chains"][f"{name}, {label}"] = figures
             r, e, j = figures["relaxed_steps"], figures["final_error"], figures["w_jumps"]
             gain = "-" if figures["string_gain_max"] is None else f"{figures['string_gain_max']:.2f} (robot {figures['string_gain_robot']})"
-            print(f"{name:<8} {label:<22} {r[0]:>6}/{r[1]:>5.0f}/{r[2]:<6}  {e[0]:>8.2f}/{e[1]:<8.2f} "
+            print(f"{name:<12} {label:<22} {r[0]:>6}/{r[1]:>5.0f}/{r[2]:<6}  {e[0]:>8.2f}/{e[1]:<8.2f} "
                   f"{figures['over_0_5']:>2}/{figures['followers']:<2} {figures['tv_w_per_time_median']:>10.3f} "
                   f"{j[0]:>7.0f}/{j[1]:<7} {gain:>16} {wall:>7.1f}", flush=True)
-    demo = results["demo"] = demo_figures()
-    print("paper-c-chain5 (make demo's chain): robot, w jumps (into terminal mode), TV w per unit time, relaxed steps")
-    for rid, r in demo["robots"].items():
-        print(f"  {rid}: {r['w_jumps']:>3} ({r['w_jumps_terminal']:>3})  {r['tv_w_per_time']:.3f}  {demo['relaxed_steps'][rid]}")
-    print(f"  robot 5's TV of w over robot 2's: {demo['tv_w_ratio_5_over_2']:.2f}; string gain max "
-          f"{demo['string_gain']['max']:.2f} (robot {demo['string_gain']['robot']})")
+    for label, overrides in SETTINGS:
+        demo = results[f"demo, {label}"] = demo_figures(overrides)
+        print(f"paper-c-chain5 (make demo's chain), {label}: robot, w jumps (into terminal mode), TV w per unit time, relaxed steps")
+        for rid, r in demo["robots"].items():
+            print(f"  {rid}: {r['w_jumps']:>3} ({r['w_jumps_terminal']:>3})  {r['tv_w_per_time']:.3f}  {demo['relaxed_steps'][rid]}")
+        print(f"  robot 5's TV of w over robot 2's: {demo['tv_w_ratio_5_over_2']:.2f}; string gain max "
+              f"{demo['string_gain']['max']:.2f} (robot {demo['string_gain']['robot']})")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1) + "\n")
     print(f"results: {args.out}")

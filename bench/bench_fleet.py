@@ -6,7 +6,7 @@ in-process reference measured in the same run.
     make bench-fleet-avoid    (python -m bench.bench_fleet --sizes 20 --avoid 45: collision avoidance on)
 
 For each N a chain of N robots like paper-c-chain5 (a scripted leader, N-1 dual-mode followers
-with the robust terminal controller, F = [-20, 0], the same U, H and gains), at dt = 0.1, is
+with its terminal controller (the slot-tracking law), F = [-20, 0], the same U, H and gains), at dt = 0.1, is
 run in one process (the reference) and as the fleet over Zenoh through `fleet run` (router,
 world, recorder, launcher, N agents; access control on), in lockstep (60 s of sim time) and in
 real time (20 s; 60 s for N = 64). Printed per run:

@@ -2,7 +2,8 @@
 
     make bench-chatter    (python -m bench.chatter [--robot 5] [--from 30] [--to 40] [--out runs/chatter.png])
 
-paper-c-chain5 (robust law) and wedge7-sbc (SBC law) run in process; then, at every step k,
+paper-c-chain5 with the paper's robust law as terminal law (`PAPER`: its ball X_f and the
+invariance constraints it needs) and wedge7-sbc (SBC law) run in process; then, at every step k,
 each follower's terminal law is evaluated on what it would see there, unsaturated, and its w
 split exactly into the terms of its equation:
 - the robust law (12), on the leader's and its own pose at k, its v applied at k-1 and its
@@ -38,6 +39,7 @@ SCENARIO = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "pa
 TERMS = ("h v^2", "-2 K e'", "-K^2 e", "-beta1 tanh(e/eps)")
 SBC_TERMS = ("k1 e_l sin(g)/d", "k2 e_eta l cos(g)/d", "l w_i cos(g)/d", "v_i sin(dtheta)/d")
 SBC_SCENARIO = SCENARIO.parent / "wedge7-sbc.toml"
+PAPER = ['defaults.mpc.terminal="robust"', "defaults.mpc.invariance_steps=10"]
 
 
 def law_terms(params, dt: float):
@@ -179,7 +181,7 @@ def main(argv=None) -> int:
     parser.add_argument("--to", dest="t1", type=float, default=40.0)
     parser.add_argument("--out", type=Path, default=Path("runs") / "chatter.png")
     args = parser.parse_args(argv)
-    scenario = load(SCENARIO)
+    scenario = load(SCENARIO, PAPER)
     record = run_in_process(scenario)
     report(scenario, record, "robust")
     jumps_by_mode(scenario, record)

@@ -143,7 +143,7 @@ def cmd_check(args) -> int:
     for robot in scenario.robots:
         if robot.controller == "dual-mode":
             m = robot.mpc
-            print(f"  robot {robot.id}: X_f = |x_e|_Q <= {m.terminal_radius:g}, terminal law {robot.terminal}, "
+            print(f"  robot {robot.id}: {_terminal_set_line(robot, scenario.dt)}, terminal law {robot.terminal}, "
                   f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H) (H = {m.horizon})")
         if (a := robot.avoid) is not None:
             ahead = scenario.gives_way_to(robot.id)
@@ -151,6 +151,21 @@ def cmd_check(args) -> int:
                   f"{robot.safety_radius:g}, margin {a.margin:g}); gives way to (avoids the predicted paths of) "
                   f"{', '.join(ahead) or 'nobody'}, avoids the others as they stand")
     return 0
+
+
+def _terminal_set_line(robot, dt: float) -> str:
+    from agents.invariance import terminal_set
+    from agents.tracking import SlotTrackingLaw
+
+    m = robot.mpc
+    if m.terminal_shape is None:
+        return f"X_f = |x_e|_Q <= {m.terminal_radius:g}"
+    law = SlotTrackingLaw(robot.tracking, robot.setpoint, dt=dt)
+    found, lead = terminal_set(law, m.bounds, robot.tracking.leader_motion(m.bounds)), robot.tracking.leader_motion(m.bounds)
+    d, beta = m.terminal_shape
+    return (f"X_f = |[E, {beta:g} d dtheta]| <= {m.terminal_radius:g} (d = {d:g}; computed: on {found.checked} sampled states "
+            f"x leader inputs u^T is inside U by >= {found.worst_input_margin:.3f} and |t(x+)|^2 <= {found.worst_growth:.3f} r^2, "
+            f"for a leader keeping its plan with v in [{lead.v_lo:g}, {lead.v_hi:g}], |w| <= {lead.w_max:g})")
 
 
 def cmd_run(args) -> int:

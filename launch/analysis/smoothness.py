@@ -9,7 +9,11 @@ Per robot, over its applied inputs u(k) = (v(k), w(k)), k = 0 .. K-1, at samplin
 
 Per follower j, the string gain: its peak position error |(dx, dy)| of (3) after the first
 manoeuvre of its root (the first step at which the root's scripted input changes), over the
-same peak of the first follower on its path from the root (its ancestor at depth 1). A gain
+same peak of the first follower on its path from the root (its ancestor at depth 1). The peak
+is taken from the first step, at or after the manoeuvre, at which the follower is settled
+(error at most SETTLED), so that what is left of its start is not counted as the manoeuvre's
+effect (deep in a long chain the start's transient outlasts the root's first straight); a
+follower never settled counts from the manoeuvre. A gain
 above 1 deeper in a chain means errors grow down it (string amplification). Defined for
 scripted roots only (a waypoint root changes its input at every step).
 """
@@ -24,6 +28,7 @@ from agents.types import InputBounds
 from protocol.scenario import Scenario
 
 JUMP_SHARE = 0.5  # a w jump: a change of more than this share of U's width in w between two steps
+SETTLED = 0.5  # a follower counts as settled once its position error is at most this (the chain criteria's)
 
 
 def jump_steps(w: np.ndarray, limits: InputBounds | None) -> np.ndarray:
@@ -84,7 +89,12 @@ def string_gains(scenario: Scenario, poses: np.ndarray, ids: tuple[str, ...]) ->
         if start is not None and start < len(poses):  # (a run stopped before the manoeuvre has no peak)
             i, j = ids.index(robot.leader), ids.index(robot.id)
             errors = [cartesian_error(poses[k, i], poses[k, j], robot.setpoint.cartesian) for k in range(start, len(poses))]
-            peak = float(max(np.hypot(e[0], e[1]) for e in errors))
+            sizes = np.array([np.hypot(e[0], e[1]) for e in errors])
+            settled = np.nonzero(sizes <= SETTLED)[0]
+            if len(settled):  # the peak the manoeuvre causes, not what is left of the start
+                start += int(settled[0])
+                sizes = sizes[settled[0]:]
+            peak = float(sizes.max())
         peaks[robot.id] = peak
         out[robot.id] = {"peak_error": peak, "from_step": start}
     for rid, entry in out.items():

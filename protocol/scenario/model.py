@@ -13,6 +13,7 @@ from agents.mpc import MPCParams
 from agents.robust import RobustParams
 from agents.sbc import SBCParams
 from agents.script import Segment
+from agents.tracking import TrackingParams
 from agents.types import InputBounds
 from agents.waypoints import Route
 
@@ -30,6 +31,7 @@ class RobotConfig:
     terminal: str | None  # terminal law of a dual-mode robot
     robust: RobustParams | None
     sbc: SBCParams | None
+    tracking: TrackingParams | None = None
     safety_radius: float = 3.0  # the robot's safety circle (two robots keep the sum of theirs apart)
     route: Route | None = None  # a waypoint root's path (controller "waypoints")
 

@@ -7,9 +7,10 @@ Layout (docs/scenarios.md has the full reference):
     [defaults.mpc]     H, Q, R, r, band, penalty, max_iter, terminal, invariance_steps
     [defaults.robust]  k1, k2, beta1, boundary_layer, v0
     [defaults.sbc]     k1, k2, d
+    [defaults.tracking] k, d
     [defaults.safety]  radius, avoid, range, margin, penalty
     [[robots]]         id, pose, controller, leader, setpoint | polar_setpoint, script | waypoints, speed, gap,
-                       and optional limits / mpc / robust / sbc / safety tables overriding the defaults
+                       and optional limits / mpc / robust / sbc / tracking / safety tables overriding the defaults
     [[obstacles]]      center, radius
 
 Unknown keys, wrong types and out-of-range values raise `ScenarioError`, whose message
@@ -69,7 +70,7 @@ def parse(raw: dict) -> Scenario:
     robots_raw = require(raw, "robots", "robots")
     if not isinstance(robots_raw, list) or not robots_raw:
         raise ScenarioError("robots", f"must be a non-empty array of tables, got {describe(robots_raw)}")
-    robots = tuple(robot_config(r, i, defaults) for i, r in enumerate(robots_raw))
+    robots = tuple(robot_config(r, i, defaults, dt) for i, r in enumerate(robots_raw))
 
     edges = [Edge(leader=r.leader, follower=r.id, setpoint=r.setpoint) for r in robots if r.leader is not None]
     try:

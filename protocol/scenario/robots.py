@@ -1,5 +1,5 @@
 """One [[robots]] table into a RobotConfig: its controller, set point, script or route, and the
-defaults' limits / mpc / robust / sbc / safety tables merged key by key with the robot's own."""
+defaults' limits / mpc / robust / sbc / tracking / safety tables merged key by key with the robot's own."""
 
 from __future__ import annotations
 
@@ -8,10 +8,12 @@ from typing import Any
 
 from agents.avoidance import AvoidParams
 from agents.formation import FormationError, SetPoint
+from agents.invariance import terminal_set
 from agents.mpc import MPCParams
 from agents.robust import RobustParams
 from agents.sbc import SBCParams
 from agents.script import Segment
+from agents.tracking import SlotTrackingLaw, TrackingParams
 from agents.types import InputBounds
 from agents.waypoints import Route
 from protocol.keys import NAME
@@ -31,18 +33,19 @@ from protocol.scenario.fields import (
 )
 from protocol.scenario.model import SAFETY_RADIUS, RobotConfig
 
-CONTROLLERS = ("script", "waypoints", "mpc", "dual-mode", "robust", "sbc")
+CONTROLLERS = ("script", "waypoints", "mpc", "dual-mode", "robust", "sbc", "tracking")
 ROOT_CONTROLLERS = ("script", "waypoints")
-TERMINAL_LAWS = ("robust", "sbc")
+TERMINAL_LAWS = ("robust", "sbc", "tracking")
 LIMITS_KEYS = ("v", "w")
 INVARIANCE_STEPS = 10  # default M of [mpc] invariance_steps (agents/mpc.py)
 MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "invariance_steps")
 ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 SBC_KEYS = ("k1", "k2", "d")
+TRACKING_KEYS = ("k", "d", "leader_v", "leader_w")
 SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty")
-SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "safety": SAFETY_KEYS}
+SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "tracking": TRACKING_KEYS, "safety": SAFETY_KEYS}
 ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
-               "limits", "mpc", "robust", "sbc", "safety")
+               "limits", "mpc", "robust", "sbc", "tracking", "safety")
 ROUTE_GAP = 10.0  # default gap of a waypoint root behind its virtual target
 
 
@@ -135,6 +138,32 @@ def _sbc(defaults: dict, robot: dict, where: str) -> SBCParams:
     return SBCParams(**values)
 
 
+def _tracking(defaults: dict, robot: dict, where: str, limits: InputBounds | None) -> TrackingParams:
+    table, names = merged(defaults, robot, "tracking", where)
+    field = f"{where}.tracking"
+    k = positive(as_number(*lookup(table, names, "k", field)), names.get("k", f"{field}.k"))
+    d = lookup(table, names, "d", field, None)
+    leader_v = lookup(table, names, "leader_v", field, None)
+    leader_w = lookup(table, names, "leader_w", field, None)
+    if leader_v[0] is not None:
+        interval = as_interval(*leader_v)
+        if limits is not None and not (limits.v_min <= interval[0] and interval[1] <= limits.v_max):
+            raise ScenarioError(leader_v[1], f"{list(interval)} must lie inside limits.v")
+        leader_v = (interval, leader_v[1])
+    return TrackingParams(k=k, d=None if d[0] is None else positive(as_number(*d), d[1]),
+                          leader_v=leader_v[0], leader_w=None if leader_w[0] is None else positive(as_number(*leader_w), leader_w[1]))
+
+
+def _terminal_set(mpc: MPCParams, tracking: TrackingParams, setpoint: SetPoint, dt: float, field: str) -> MPCParams:
+    """The tracking law's X_f, computed (agents/invariance.py) into the MPC's terminal radius and shape."""
+    law = SlotTrackingLaw(tracking, setpoint, dt=dt)
+    found = terminal_set(law, mpc.bounds, tracking.leader_motion(mpc.bounds))
+    if found.radius is None:
+        raise ScenarioError(field, "no terminal set X_f is invariant under the tracking law with inputs "
+                            "in U for this leader motion: narrow tracking.leader_v or leader_w, or lower tracking.k")
+    return dataclasses.replace(mpc, terminal_radius=found.radius, terminal_shape=found.shape)
+
+
 def _script(value: Any, field: str, limits: InputBounds | None) -> tuple[Segment, ...]:
     if not isinstance(value, list) or not value:
         raise ScenarioError(field, f"must be a non-empty list of [v, w, duration], got {describe(value)}")
@@ -148,7 +177,7 @@ def _script(value: Any, field: str, limits: InputBounds | None) -> tuple[Segment
     return tuple(segments)
 
 
-def robot_config(raw: Any, index: int, defaults: dict) -> RobotConfig:
+def robot_config(raw: Any, index: int, defaults: dict, dt: float) -> RobotConfig:
     table = as_table(raw, f"robots[{index}]")
     rid = as_string(require(table, "id", f"robots[{index}].id"), f"robots[{index}].id")
     if not NAME.match(rid):
@@ -171,6 +200,10 @@ def robot_config(raw: Any, index: int, defaults: dict) -> RobotConfig:
     law = terminal if controller == "dual-mode" else controller
     robust = _robust(defaults, table, where) if law == "robust" else None
     sbc = _sbc(defaults, table, where) if law == "sbc" else None
+    tracking = _tracking(defaults, table, where, limits) if law == "tracking" else None
+    if tracking is not None and controller == "dual-mode":
+        field = merged(defaults, table, "tracking", where)[1].get("leader_w", f"{where}.tracking.leader_w")
+        mpc = _terminal_set(mpc, tracking, setpoint, dt, field)
     safety, names = merged(defaults, table, "safety", where)
     radius, field = lookup(safety, names, "radius", f"{where}.safety", SAFETY_RADIUS)
     radius = positive(as_number(radius, field), field)
@@ -179,7 +212,7 @@ def robot_config(raw: Any, index: int, defaults: dict) -> RobotConfig:
         mpc = dataclasses.replace(mpc, avoid=avoid)
     return RobotConfig(
         id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
-        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, safety_radius=radius, route=route,
+        limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, tracking=tracking, safety_radius=radius, route=route,
     )
 
 

@@ -1,6 +1,7 @@
 """Lemma 4.3 off the nominal start (launch/analysis/montecarlo.py): the failing link of the proof with the
-paper's terminal constraint alone, the invariance constraints that repair it, and the
-Monte Carlo tool's own promises (independence from the worker count, its outputs, bad input)."""
+paper's robust law and ball X_f under the terminal constraint alone, the invariance constraints
+that repair it, the slot-tracking law's computed X_f that needs none, and the Monte Carlo tool's
+own promises (independence from the worker count, its outputs, bad input)."""
 
 
 import numpy as np
@@ -12,8 +13,8 @@ from tests.support import scenario_path
 CHAIN = str(scenario_path("paper-c-chain5"))
 
 
-def chain_trial(trial: int, invariance_steps: int, seed: int = 1) -> dict:
-    raw = load_raw(CHAIN, [f"defaults.mpc.invariance_steps={invariance_steps}"])
+def chain_trial(trial: int, invariance_steps: int, seed: int = 1, terminal: str = "robust") -> dict:
+    raw = load_raw(CHAIN, [f"defaults.mpc.invariance_steps={invariance_steps}", f'defaults.mpc.terminal="{terminal}"'])
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(trial + 1)[trial])
     return run_trial(perturbed(raw, rng, Draw()))
 
@@ -40,6 +41,15 @@ def test_the_invariance_constraints_repair_that_trial():
     robot = chain_trial(1, invariance_steps=10)["2"]
     assert robot["converged"]
     assert robot["lemma_checked"] >= 5  # not vacuous
+    assert robot["lemma_violations"] == 0, robot["lemma_failures"]
+
+
+def test_the_tracking_laws_computed_x_f_needs_no_invariance_constraints():
+    """The scenario's own terminal law: X_f computed invariant under it (agents/invariance.py), so
+    (9) alone is enough and the same start decreases at every checked step of robot 2."""
+    robot = chain_trial(1, invariance_steps=0, terminal="tracking")["2"]
+    assert robot["converged"]
+    assert robot["lemma_checked"] >= 5
     assert robot["lemma_violations"] == 0, robot["lemma_failures"]
 
 
