@@ -89,7 +89,10 @@ def shape_residual(x_e, d: float, beta: float) -> list:
 
 
 def terminal_measure(x_e, params: MPCParams):
-    """|t(x_e)|^2 (X_f: <= r^2)."""
+    """|t(x_e)|^2 (X_f: <= r^2); for the ball x_e' Q x_e, as the paper writes it."""
+    if params.terminal_shape is None:
+        Q = params.Q
+        return Q[0] * x_e[0] ** 2 + Q[1] * x_e[1] ** 2 + Q[2] * x_e[2] ** 2
     return sum(t * t for t in terminal_residual(x_e, params))
 
 
