@@ -31,7 +31,13 @@ what remains.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
+import os
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -39,7 +45,7 @@ import numpy as np
 from agents.geometry import cartesian_error
 from agents.mpc import shape_residual
 from agents.types import InputBounds
-from world.buffered import compiled
+from world.buffered import cache_dir, compiled
 from world.model import unicycle_step
 
 SEARCH, VERIFY = (300, 150), (3000, 1500)  # (inside, on the boundary) per leader input
@@ -80,16 +86,24 @@ class TerminalSet:
     d: float = 0.0
 
 
-def _closed_loop(law):
-    """(x_e, u_i) -> (x_e+, u^T unsaturated) on numbers, the leader at the origin."""
-    x_e, u_i = ca.SX.sym("x_e", 3), ca.SX.sym("u_i", 2)
-    sp = law.setpoint
-    q_i = ca.DM.zeros(3)
-    q_j = ca.vertcat(sp[0] - x_e[0], sp[1] - x_e[1], -x_e[2])
-    u, _ = law.symbolic(q_i, q_j, ca.SX(0, 1), u_i, ca.DM(sp))
-    step = unicycle_step(law.dt)
-    after = ca.vertcat(*cartesian_error(step(q_i, u_i), step(q_j, u), (sp[0], sp[1])))
-    return compiled(ca.Function(f"{law.name}_closed_loop", [x_e, u_i], [after, u]))
+_LOOPS: dict[tuple, ca.Function] = {}
+
+
+def _closed_loop(law, n: int) -> ca.Function:
+    """(x_e, u_i) -> (x_e+, u^T unsaturated) on numbers, the leader at the origin, mapped over n
+    columns (built and compiled once per process for each law and n)."""
+    key = (law.cache_key, tuple(law.setpoint), n)
+    if key not in _LOOPS:
+        x_e, u_i = ca.SX.sym("x_e", 3), ca.SX.sym("u_i", 2)
+        sp = law.setpoint
+        q_i = ca.DM.zeros(3)
+        q_j = ca.vertcat(sp[0] - x_e[0], sp[1] - x_e[1], -x_e[2])
+        u, _ = law.symbolic(q_i, q_j, ca.SX(0, 1), u_i, ca.DM(sp))
+        step = unicycle_step(law.dt)
+        after = ca.vertcat(*cartesian_error(step(q_i, u_i), step(q_j, u), (sp[0], sp[1])))
+        one = compiled(ca.Function(f"{law.name}_closed_loop", [x_e, u_i], [after, u]))
+        _LOOPS[key] = one.map(n, "serial") if n > 1 else one
+    return _LOOPS[key]
 
 
 def _states(d: float, beta: float, radius: float, sizes: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
@@ -109,15 +123,11 @@ def check(law, bounds: InputBounds, leader: LeaderMotion, beta: float, radius: f
     rng = np.random.default_rng(SEED)
     states = _states(law.d, beta, radius, sizes, rng)
     inputs = leader.inputs(rng)
-    n = states.shape[1]
-    loop = _closed_loop(law).map(n, "serial")
-    margin, growth = np.inf, 0.0
-    for u_i in inputs:
-        after, u = (np.array(a) for a in loop(states, np.tile(u_i[:, None], (1, n))))
-        margin = min(margin, float(np.min(np.r_[u[0] - bounds.v_min, bounds.v_max - u[0], u[1] - bounds.w_min, bounds.w_max - u[1]])))
-        t = np.array(shape_residual(after, law.d, beta))
-        growth = max(growth, float(np.max(np.sum(t * t, axis=0))) / radius**2)
-    return margin, growth, n * len(inputs)
+    n = states.shape[1] * len(inputs)
+    after, u = (np.array(a) for a in _closed_loop(law, n)(np.tile(states, len(inputs)), np.repeat(inputs.T, states.shape[1], axis=1)))
+    margin = float(np.min(np.r_[u[0] - bounds.v_min, bounds.v_max - u[0], u[1] - bounds.w_min, bounds.w_max - u[1]]))
+    t = np.array(shape_residual(after, law.d, beta))
+    return margin, float(np.max(np.sum(t * t, axis=0))) / radius**2, n
 
 
 def _passes(margin: float, growth: float) -> bool:
@@ -157,8 +167,33 @@ def _largest(law, bounds: InputBounds, leader: LeaderMotion) -> TerminalSet:
 
 
 def terminal_set(law, bounds: InputBounds, leader: LeaderMotion) -> TerminalSet:
-    """X_f for this law, U and assumption on the leader (once per process for each)."""
+    """X_f for this law, U and assumption on the leader: once per process for each, and once
+    per machine (kept in the compiled-code cache, keyed by everything it depends on, the code of
+    the law, the model and this module included), since every process of a fleet reads the
+    scenario and the search takes about half a second."""
     key = (law.cache_key, tuple(law.setpoint), bounds, leader)
     if key not in _FOUND:
-        _FOUND[key] = _largest(law, bounds, leader)
+        _FOUND[key] = _cached(law, bounds, leader)
     return _FOUND[key]
+
+
+def _cached(law, bounds: InputBounds, leader: LeaderMotion) -> TerminalSet:
+    sources = b"".join(Path(m.__file__).read_bytes() for m in (sys.modules[__name__], sys.modules[type(law).__module__],
+                                                                 sys.modules[unicycle_step.__module__]))
+    material = repr((law.name, law.params, law.dt, law.d, tuple(map(float, law.setpoint)), bounds, leader,
+                     SEARCH, VERIFY, BETAS, MARGIN, GRID_RATIO, SEED)).encode()
+    path = cache_dir() / "terminal-sets" / f"{hashlib.sha256(material + sources).hexdigest()[:24]}.json"
+    try:
+        fields = json.loads(path.read_text())
+        return TerminalSet(**{**fields, "leader": leader})
+    except (OSError, ValueError, TypeError):
+        pass
+    found = _largest(law, bounds, leader)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(f".{os.getpid()}.tmp")
+        partial.write_text(json.dumps({k: v for k, v in dataclasses.asdict(found).items() if k != "leader"}))
+        os.replace(partial, path)
+    except OSError:
+        pass  # a read-only cache: computed again next time
+    return found

@@ -140,7 +140,9 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
 
 
 def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_reported_as_not_rejoining(tmp_path):
-    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *REALTIME, "--set", "scenario.duration=15.0") as fleet:
+    # 25 s: the run ends 5 s after the root's first turn, on its straight (mid-turn a follower of
+    # the slot-tracking law sits 1.7 off its slot, docs/paper.md)
+    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *REALTIME, "--set", "scenario.duration=25.0") as fleet:
         fleet.wait_started()
         time.sleep(4.0)
         killed_ns = time.time_ns()

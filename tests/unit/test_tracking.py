@@ -79,7 +79,7 @@ def test_the_computed_x_f_is_invariant_on_states_it_was_not_computed_from():
     assert found.radius is not None and found.worst_input_margin >= 0 and found.worst_growth <= 1
     rng = np.random.default_rng(SEED + 1)  # another sample than the one that chose the set
     states = _states(tracking.d, found.beta, found.radius, (20000, 10000), rng)
-    loop = _closed_loop(tracking).map(states.shape[1], "serial")
+    loop = _closed_loop(tracking, states.shape[1])
     for u_i in [[25.0, -0.1], [25.0, 0.1], [35.0, -0.1], [35.0, 0.1], [30.0, 0.0], [27.0, 0.05]]:
         after, u = (np.array(a) for a in loop(states, np.tile(np.array(u_i)[:, None], (1, states.shape[1]))))
         assert np.all(u[0] >= U.v_min) and np.all(u[0] <= U.v_max) and np.all(np.abs(u[1]) <= U.w_max)  # (a)
