@@ -19,6 +19,9 @@ Choices where the paper is silent (docs/paper.md lists them too):
 - Terminal constraint unattainable (the soft constraint of agents/mpc.py is violated and no
   feasible warm start exists): the solver's best sequence is applied; mode "relaxed".
 - Conventional MPC: no X_f and no terminal controller; the warm start repeats the last input.
+- Rate limits in U (not in the paper): the problem keeps its inputs within them of u(k-1)
+  (agents/mpc.py), the terminal law's inputs are held within them (agents/terminal.py), and the
+  warm start is brought within them before it is weighed.
 
 Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
 - The robots and obstacles in range fill the problem's slots; with none in range the problem is
@@ -74,6 +77,7 @@ class MPCController:
         self.last_mpc: dict | None = None  # what the last MPC step weighed (for Lemma 4.3's diagnosis)
         self.slots = None if params.avoid is None else Slots(params.avoid, params.horizon, radius, obstacles)
         self._left_terminal = False
+        self._before = None  # u(k-1), the rate limits' reference (None at k = 0)
 
     def in_terminal_region(self, x_e) -> bool:
         r = self.params.terminal_radius
@@ -89,16 +93,17 @@ class MPCController:
         if self.in_terminal_region(x_e):
             decision = self._terminal_step(q_i, q_j, leader_plan)
             if near:
-                decision = self._if_safe(decision, self.ocp.parameters(q_j, q_i, leader_plan, slots))
+                decision = self._if_safe(decision, self.ocp.parameters(q_j, q_i, leader_plan, slots, self._before))
         if decision is None:
             decision = self._mpc_step(q_i, q_j, leader_plan, slots, near)
         if self.terminal is not None:
             self._memory = self.terminal.memory_after(q_i, q_j, decision.u)
         self._plan = decision.plan
+        self._before = decision.u
         return decision
 
     def _terminal_step(self, q_i, q_j, leader_plan) -> Decision:
-        u, status = self.terminal.control(q_i, q_j, self._memory, leader_plan[0])
+        u, status = self.terminal.control(q_i, q_j, self._memory, leader_plan[0], self._before)
         plan = self.terminal.rollout(q_i, q_j, u, leader_plan)
         return Decision(u=u, plan=plan, mode="terminal", status=status)
 
@@ -116,13 +121,14 @@ class MPCController:
         return "active" if clearance < self.ACTIVE else "clear"
 
     def _mpc_step(self, q_i, q_j, leader_plan, slots=None, near: int = 0) -> Decision:
-        p = self.ocp.parameters(q_j, q_i, leader_plan, slots)
+        p = self.ocp.parameters(q_j, q_i, leader_plan, slots, self._before)
         tol = FormationOCP.FEASIBILITY_TOL
-        candidate = self.params.bounds.clip(self._plan)
+        bounds = self.params.bounds
+        candidate = self._within_rates(bounds.clip(self._plan))
         cand_cost, cand_excess, cand_errors, cand_clear = self.ocp.evaluate(candidate, p)
         cand_ok = cand_excess <= tol and np.isfinite(cand_cost) and cand_clear >= -self.INTRUSION
         try:
-            result = self.ocp.solve(p=p, guess=self._plan)
+            result = self.ocp.solve(p=p, guess=self._plan if bounds.rates is None else candidate)
         except (RuntimeError, ValueError, FloatingPointError) as error:  # CasADi reports failures as RuntimeError
             result = OCPResult(candidate, cand_cost, cand_excess, cand_clear, False, f"solver error: {error}", 0.0, 0)
         intrudes = result.clearance < -self.INTRUSION
@@ -134,6 +140,9 @@ class MPCController:
             used, cost, mode = result.plan, result.cost, "relaxed"
         else:
             used, cost, mode = result.plan, result.cost, "mpc"
+        if used is result.plan and bounds.rates is not None:  # the QP's tolerance (~1e-6) taken off exactly
+            result = dataclasses.replace(result, plan=self._within_rates(result.plan))
+            used = result.plan
         status = result.status if used is result.plan else f"{result.status}; kept warm start"
         if self._left_terminal:
             status, self._left_terminal = f"left X_f (terminal input unsafe); {status}", False
@@ -145,6 +154,17 @@ class MPCController:
         avoid, clearance = (self._avoid_word(clearance), clearance) if near else ("off", None)
         return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status,
                         avoid=avoid, clearance=clearance)
+
+    def _within_rates(self, plan: np.ndarray) -> np.ndarray:
+        """plan (H, 2) brought within the rate limits step by step from u(k-1); itself without them."""
+        bounds = self.params.bounds
+        if bounds.rates is None:
+            return plan
+        rows, before = [], self._before
+        for u in plan:
+            before = bounds.rate_clip(u, before)
+            rows.append(before)
+        return np.array(rows)
 
     def _tail(self, q_i, q_j, leader_plan, used) -> np.ndarray:
         """u_j^T(k+H) at the predicted state x_e(k+H) (step 2c); the last input without a terminal law."""

@@ -20,6 +20,9 @@ multiplier, the solution is the hard one (s = 0); when it is not, the solver sti
 the input sequence closest to reaching X_f, which the dual-mode controller reports as mode
 "relaxed" instead of failing. The conventional MPC (no X_f) has lambda = 1 and no constraint.
 
+With rate limits in U (bounds.dv, bounds.dw; not in the paper) the inputs are also kept within
+them of each other and of the input applied at k-1: linear constraints, exact in every QP.
+
 With params.avoid (collision avoidance, not in the paper; agents/avoidance.py) the problem also
 keeps j's predicted positions at k+1 .. k+H the required distance from each neighbour's path
 and obstacle in its slots, every such constraint softened by one more slack a (in units of
@@ -137,7 +140,7 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
         before_j = Q_j[:, H - 2] if H > 1 else q_j
         for q_i_m, q_j_m in terminal_closed_loop(law, params.bounds, Q_i[:, H - 1], Q_j[:, H - 1],
                                                  law.memory_symbolic(before_i, before_j, U[:, H - 1], law_setpoint),
-                                                 U_i[:, H - 1], law_setpoint, params.invariance_steps):
+                                                 U_i[:, H - 1], law_setpoint, params.invariance_steps, before=U[:, H - 1]):
             terminals.append(weighted(ca.vertcat(*cartesian_error(q_i_m, q_j_m, (xy[0], xy[1])))))
     return residuals, terminals, ca.horzcat(*errors), Q_j
 
@@ -162,7 +165,9 @@ def _build(dt: float, params: MPCParams, law):
     U_i = ca.SX.sym("U_i", 2, H)
     xy, law_xy = ca.SX.sym("setpoint", 2), ca.SX.sym("law_setpoint", 2)
     slots = ca.SX.sym("slots", Slots.size_for(avoid, H) if avoid else 0)
-    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy, slots)
+    rates = params.bounds.rates
+    prev = ca.SX.sym("prev", 0 if rates is None else 3)  # [u(k-1), 1 if there was one]
+    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy, slots, prev)
     residuals, terminals, X_e, Q_j = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
                                                 law_setpoint=law_xy)
     J = sum(ca.sumsqr(r) for r in residuals)
@@ -184,6 +189,14 @@ def _build(dt: float, params: MPCParams, law):
         elastic.append(z.shape[0])
         z, lbz, ubz, cost, extra = ca.vertcat(z, a), lbz + [0.0], ubz + [np.inf], cost + avoid.penalty * a, extra + [a]
         constraints += [(None, -g - a) for g in clear]
+    if rates is not None:  # |u(k+m) - u(k+m-1)| <= rate, from u(k-1) where there was one (linear: exact in the QP)
+        free = 1e9 * (1.0 - prev[2])
+        for m in range(H):
+            before = prev[0:2] if m == 0 else U[:, m - 1]
+            for c in (n for n in range(2) if np.isfinite(rates[n])):
+                change = U[c, m] - before[c]
+                slack = free if m == 0 else 0.0
+                constraints += [(None, change - rates[c] - slack), (None, -change - rates[c] - slack)]
     lower, upper = np.tile(params.bounds.lower, H) / scale, np.tile(params.bounds.upper, H) / scale
     solver = GaussNewtonSQP(z=z, p=p, residuals=residuals + extra, linear_cost=cost, constraints=constraints,
                             lbz=np.r_[lower, lbz], ubz=np.r_[upper, ubz], max_iter=params.max_iter, elastic=tuple(elastic),
@@ -231,20 +244,24 @@ class FormationOCP:
         self._scale, self._evaluate, self._solver = _PROBLEMS[key]
         H = params.horizon
         self._slots = 0 if params.avoid is None else Slots.size_for(params.avoid, H)
-        self._p = np.zeros(6 + 2 * H + 4 + self._slots)
+        self._rates = params.bounds.rates is not None
+        self._p = np.zeros(6 + 2 * H + 4 + self._slots + (3 if self._rates else 0))
         self._p[6 + 2 * H:8 + 2 * H] = self.setpoint
         if law is not None:
             self._p[8 + 2 * H:10 + 2 * H] = law.setpoint
 
-    def parameters(self, q_j, q_i, leader_plan, slots=None) -> np.ndarray:
+    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None) -> np.ndarray:
         """p = [q_j(k), q_i(k), u_hat_i(k .. k+H-1; k), F^d, the law's set point, avoidance
-        slots (agents/avoidance.py: Slots.fill; empty without avoidance)] (a new array)."""
+        slots (agents/avoidance.py: Slots.fill; empty without avoidance), and with rate limits
+        [u(k-1), 1] (the input applied at the step before; [0, 0, 0] at the first)] (a new array)."""
         H = self.params.horizon
         p = self._p.copy()
         p[0:3], p[3:6] = q_j, q_i
         p[6:6 + 2 * H] = np.ravel(leader_plan)
         if self._slots:
-            p[10 + 2 * H:] = slots
+            p[10 + 2 * H:10 + 2 * H + self._slots] = slots
+        if self._rates and before is not None:
+            p[-3:] = [before[0], before[1], 1.0]
         return p
 
     def evaluate(self, plan: np.ndarray, p: np.ndarray) -> tuple[float, float, np.ndarray, float]:

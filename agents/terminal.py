@@ -8,10 +8,12 @@ leader's velocity says so with `needs_leader_input = True`; the robust law does 
 formula never reads u_i. Its output is saturated to U here, never inside the law.
 
 `TerminalFunctions` compiles, for one law, U, dt and H:
-  control   u_j^T(k) at (q_i(k), q_j(k)), saturated (Algorithm step 1b)
+  control   u_j^T(k) at (q_i(k), q_j(k)), saturated (Algorithm step 1b); with rate limits in U
+            (not in the paper), first kept within them of the input applied at k-1
   memory    the law's memory after a step
   rollout   u_j^T(k+1 .. k+H) predicted after u_j^T(k) is applied (step 2b): the follower rolls
-            forward under the law, the leader under its transmitted plan
+            forward under the law, the leader under its transmitted plan (each input within the
+            rate limits of the one before)
   tail      u_j^T(k+H) at the end of an MPC sequence (step 2c)
 Each is one call to machine code (the closed loop of 2b used to be H rounds of Python).
 """
@@ -64,19 +66,28 @@ class TerminalLaw:
 _FUNCTIONS: dict[tuple, tuple[Buffered, ...]] = {}
 
 
-def saturate(u, bounds: InputBounds | None):
-    """u clipped to U, on symbols."""
-    return u if bounds is None else ca.fmin(ca.fmax(u, ca.DM(bounds.lower)), ca.DM(bounds.upper))
+def saturate(u, bounds: InputBounds | None, before=None, has_before=1.0):
+    """u within the rate limits of `before` (where has_before > 0.5; with rate limits only), then
+    clipped to U, on symbols."""
+    if bounds is None:
+        return u
+    rates = bounds.rates
+    if rates is not None and before is not None:
+        limited = ca.fmin(ca.fmax(u, before - ca.DM(rates)), before + ca.DM(rates))
+        u = ca.if_else(has_before > 0.5, limited, u)
+    return ca.fmin(ca.fmax(u, ca.DM(bounds.lower)), ca.DM(bounds.upper))
 
 
-def terminal_closed_loop(law: TerminalLaw, bounds: InputBounds | None, q_i, q_j, memory, u_i, setpoint, steps: int):
+def terminal_closed_loop(law: TerminalLaw, bounds: InputBounds | None, q_i, q_j, memory, u_i, setpoint, steps: int,
+                         before=None):
     """The saturated law's closed loop on symbols, from (q_i, q_j) and the law's memory, the
-    leader holding input u_i, for `steps` steps: yields the poses (q_i, q_j) after each step.
+    leader holding input u_i, for `steps` steps (each input within the rate limits of the one
+    before it, the first of `before`): yields the poses (q_i, q_j) after each step.
     The MPC's invariance constraints (agents/mpc.py) are written on it."""
     step = unicycle_step(law.dt)
     for _ in range(steps):
         u, _ = law.symbolic(q_i, q_j, memory, u_i, setpoint)
-        u = saturate(u, bounds)
+        u = before = saturate(u, bounds, before)
         memory = law.memory_symbolic(q_i, q_j, u, setpoint)
         q_j, q_i = step(q_j, u), step(q_i, u_i)
         yield q_i, q_j
@@ -98,27 +109,30 @@ def _build(law: TerminalLaw, bounds: InputBounds | None, horizon: int, leader_ho
     memory, setpoint = ca.SX.sym("memory", law.MEMORY), ca.SX.sym("setpoint", 2)
     plan_i, used = ca.SX.sym("plan_i", 2, L), ca.SX.sym("used", 2, H)
 
-    def law_at(qi, qj, mem, ui):
+    prev = ca.SX.sym("prev", 3)  # [u(k-1), 1 if there was one]: the rate limits' reference
+
+    def law_at(qi, qj, mem, ui, before, has_before=1.0):
         u, singular = law.symbolic(qi, qj, mem, ui, setpoint)
-        return saturate(u, bounds), singular
+        return saturate(u, bounds, before, has_before), singular
 
     def leader(m):
         return plan_i[:, min(m, L - 1)]
 
-    control = ca.Function(f"{law.name}_control", [q_i, q_j, memory, u_i, setpoint], list(law_at(q_i, q_j, memory, u_i)))
+    control = ca.Function(f"{law.name}_control", [q_i, q_j, memory, u_i, setpoint, prev],
+                          list(law_at(q_i, q_j, memory, u_i, prev[0:2], prev[2])))
     after = ca.Function(f"{law.name}_after", [q_i, q_j, u_now, setpoint], [law.memory_symbolic(q_i, q_j, u_now, setpoint)])
     # step 2b: u^T(k+1 .. k+H) after u^T(k) = u_now is applied at (q_i(k), q_j(k))
     mem, u, qi, qj, columns = law.memory_symbolic(q_i, q_j, u_now, setpoint), u_now, q_i, q_j, []
     for m in range(1, H + 1):
         qj, qi = step(qj, u), step(qi, leader(m - 1))
-        u, _ = law_at(qi, qj, mem, leader(m))
+        u, _ = law_at(qi, qj, mem, leader(m), u)
         mem = law.memory_symbolic(qi, qj, u, setpoint)
         columns.append(u)
     plan = ca.Function(f"{law.name}_rollout", [q_i, q_j, u_now, plan_i, setpoint], [ca.horzcat(*columns)])
     # step 2c: u^T(k+H) at the end of the MPC sequence `used` (its inputs for k .. k+H-1)
     Q_j, Q_i = ca.horzcat(q_j, roll(q_j, used)), ca.horzcat(q_i, roll(q_i, plan_i[:, [min(m, L - 1) for m in range(H)]]))
     mem_tail = law.memory_symbolic(Q_i[:, H - 1], Q_j[:, H - 1], used[:, H - 1], setpoint)
-    tail, _ = law_at(Q_i[:, H], Q_j[:, H], mem_tail, leader(H))
+    tail, _ = law_at(Q_i[:, H], Q_j[:, H], mem_tail, leader(H), used[:, H - 1])
     tail = ca.Function(f"{law.name}_tail", [q_i, q_j, used, plan_i, setpoint], [tail])
     return tuple(Buffered(compiled(f)) for f in (control, after, plan, tail))
 
@@ -135,8 +149,10 @@ class TerminalFunctions:
         L = self.leader_horizon
         return plan[:L] if len(plan) >= L else np.vstack([plan, np.repeat(plan[-1:], L - len(plan), axis=0)])
 
-    def control(self, q_i, q_j, memory, u_i) -> tuple[np.ndarray, str]:
-        u, singular = self._control(q_i, q_j, memory, u_i, self.law.setpoint)
+    def control(self, q_i, q_j, memory, u_i, before=None) -> tuple[np.ndarray, str]:
+        """u^T(k), saturated to U, within the rate limits of `before` (the input applied at k-1)."""
+        prev = np.zeros(3) if before is None else np.r_[before, 1.0]
+        u, singular = self._control(q_i, q_j, memory, u_i, self.law.setpoint, prev)
         return u.copy(), "singular" if singular[0] else "ok"
 
     def memory_after(self, q_i, q_j, u) -> np.ndarray:
@@ -156,10 +172,12 @@ class FeedbackController:
         self.law = law
         self.functions = TerminalFunctions(law, bounds=bounds, horizon=horizon, leader_horizon=leader_horizon)
         self._memory = law.initial_memory()
+        self._before = None  # the input applied at the step before
 
     def step(self, obs: Observation) -> Decision:
         q_i, q_j, plan = obs.leader_pose, obs.pose, obs.leader_plan
-        u, status = self.functions.control(q_i, q_j, self._memory, plan[0])
+        u, status = self.functions.control(q_i, q_j, self._memory, plan[0], self._before)
         planned = self.functions.rollout(q_i, q_j, u, plan)
         self._memory = self.functions.memory_after(q_i, q_j, u)
+        self._before = u
         return Decision(u=u, plan=planned, mode="singular" if status == "singular" else "feedback", status=status)

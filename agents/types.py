@@ -14,12 +14,38 @@ import numpy as np
 
 @dataclass(frozen=True)
 class InputBounds:
-    """The input set U = {v_min <= v <= v_max, w_min <= w <= w_max} (a box, as in Section V-C)."""
+    """The input set U = {v_min <= v <= v_max, w_min <= w <= w_max} (a box, as in Section V-C),
+    and optional rate limits (not in the paper; what a real drive has): |v(k) - v(k-1)| <= dv,
+    |w(k) - w(k-1)| <= dw, None where unlimited."""
 
     v_min: float
     v_max: float
     w_min: float
     w_max: float
+    dv: float | None = None
+    dw: float | None = None
+
+    @property
+    def rates(self) -> np.ndarray | None:
+        """[dv, dw] (inf where unlimited), or None without rate limits."""
+        if self.dv is None and self.dw is None:
+            return None
+        return np.array([np.inf if self.dv is None else self.dv, np.inf if self.dw is None else self.dw])
+
+    def rate_clip(self, u: np.ndarray, before: np.ndarray | None) -> np.ndarray:
+        """u within the rate limits of `before` (the input applied at the step before; None: none),
+        then within U (a new array)."""
+        rates = self.rates
+        if rates is not None and before is not None:
+            u = np.clip(u, np.asarray(before) - rates, np.asarray(before) + rates)
+        return self.clip(u)
+
+    def rate_violations(self, inputs: np.ndarray, tol: float = 1e-9) -> int | None:
+        """Steps k >= 1 at which inputs (K, 2) change by more than the rate limits; None without them."""
+        rates = self.rates
+        if rates is None:
+            return None
+        return int(np.sum(np.any(np.abs(np.diff(np.asarray(inputs), axis=0)) > rates + tol, axis=1)))
 
     @property
     def lower(self) -> np.ndarray:

@@ -5,9 +5,9 @@
 Chains of paper-c-chain5's robots, gains and U behind its scripted root: follower j starts at
 (-20 (j - 1) + a, b) with heading c, a uniform in [-6, -1], b in [-3, 3], c in [-0.08, 0.08]
 (seeded). Each chain runs in process (no messaging) with the scenario's settings (the
-slot-tracking terminal law, X_f computed, (9) alone) and with the paper's robust law (12) as
-terminal law (its ball X_f, invariance_steps = 10: the method before the tracking law), in the
-same run:
+slot-tracking terminal law, X_f computed, (9) alone), with input-rate limits added
+(dv = 3, dw = 0.1 per step) and with the paper's robust law (12) as terminal law (its ball
+X_f, invariance_steps = 10: the method before the tracking law), in the same run:
 
     chain20       20 robots, dt = 0.2, 60 s (the root's last 20 s straight)
     chain64       64 robots, dt = 0.1, 30 s
@@ -38,8 +38,9 @@ from protocol.scenario import load, parse
 
 TEMPLATE = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
 CHAINS = {"chain20": (20, 0.2, 60.0), "chain64": (64, 0.1, 30.0), "chain64-long": (64, 0.1, 100.0)}
-PAPER = {"terminal": "robust", "invariance_steps": 10}
-SETTINGS = (("scenario's", None), ("paper's robust, M=10", PAPER))
+PAPER = {"mpc.terminal": '"robust"', "mpc.invariance_steps": 10}
+RATES = {"limits.dv": 3.0, "limits.dw": 0.1}
+SETTINGS = (("scenario's", None), ("rates dv 3, dw 0.1", RATES), ("paper's robust, M=10", PAPER))
 
 
 def long_chain(n: int, dt: float, duration: float, rng: np.random.Generator, overrides: dict | None = None) -> dict:
@@ -56,7 +57,8 @@ def long_chain(n: int, dt: float, duration: float, rng: np.random.Generator, ove
         robots.append({**template, "id": str(j), "leader": str(j - 1), "pose": [-20.0 * (j - 1) + a, b, c]})
     raw["robots"] = robots
     for key, value in (overrides or {}).items():
-        raw["defaults"]["mpc"][key] = value
+        section, name = key.split(".")
+        raw["defaults"][section][name] = tomllib.loads(f"x = {value}")["x"]
     return raw
 
 
@@ -76,7 +78,7 @@ def chain_figures(summary: dict) -> dict:
 
 
 def demo_figures(overrides: dict | None = None) -> dict:
-    scenario = load(TEMPLATE, [f"defaults.mpc.{k}={v!r}".replace("'", '"') for k, v in (overrides or {}).items()])
+    scenario = load(TEMPLATE, [f"defaults.{k}={v}" for k, v in (overrides or {}).items()])
     summary = build_summary(scenario, run_in_process(scenario), mode="in-process")
     robots = {rid: {key: r["smoothness"][key] for key in ("w_jumps", "w_jumps_terminal", "tv_w_per_time")}
               for rid, r in summary["robots"].items()}

@@ -62,8 +62,8 @@ class OptiIpoptOCP:
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
         self._opti, self._U = opti, U
 
-    def parameters(self, q_j, q_i, leader_plan, slots=None):
-        return self._exact.parameters(q_j, q_i, leader_plan, slots)
+    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None):
+        return self._exact.parameters(q_j, q_i, leader_plan, slots, before)
 
     def evaluate(self, plan, p):
         return self._exact.evaluate(plan, p)
@@ -95,8 +95,8 @@ class Recording:
     def __init__(self, ocp, problems: list):
         self._ocp, self._problems = ocp, problems
 
-    def parameters(self, q_j, q_i, leader_plan, slots=None):
-        return self._ocp.parameters(q_j, q_i, leader_plan, slots)
+    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None):
+        return self._ocp.parameters(q_j, q_i, leader_plan, slots, before)
 
     def evaluate(self, plan, p):
         return self._ocp.evaluate(plan, p)

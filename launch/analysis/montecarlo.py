@@ -133,7 +133,7 @@ def summarise_trial(scenario, record, captured) -> dict:
         err = summary["final_error"]
         converged = (summary["first_terminal_step"] is not None and abs(err["dx"]) <= 0.5 and abs(err["dy"]) <= 0.5
                      and abs(err["dtheta"]) <= 0.05 and not summary["input_bound_violations"]
-                     and summary["mode_steps"].get("fallback", 0) == 0)
+                     and not summary["input_rate_violations"] and summary["mode_steps"].get("fallback", 0) == 0)
         steps = diagnosed_steps(scenario, record, robot.id, captured.get(robot.id, {}))
         held = [s for s in steps if s["leader_kept_plan"]]
         changed = [s for s in steps if not s["leader_kept_plan"]]
@@ -142,6 +142,7 @@ def summarise_trial(scenario, record, captured) -> dict:
             "leader": robot.leader, "leader_controller": scenario.robot(robot.leader).controller,
             "converged": bool(converged), "first_terminal_step": summary["first_terminal_step"],
             "final_error": err, "input_bound_violations": summary["input_bound_violations"],
+            "input_rate_violations": summary["input_rate_violations"],
             "solver_failures": summary["mode_steps"].get("fallback", 0), "relaxed_steps": summary["mode_steps"].get("relaxed", 0),
             "lemma_checked": len(held), "lemma_violations": sum(s["failure"] is not None for s in held),
             "lemma_worst_excess": max((s["excess"] for s in held), default=None),

@@ -166,6 +166,7 @@ def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
         "input_bound_violations": (
             None if robot.limits is None else int(sum(not robot.limits.contains(u) for u in inputs))
         ),
+        "input_rate_violations": None if robot.limits is None else robot.limits.rate_violations(inputs),
         "lyapunov_violations": None if lyap is None else lyap["violations"],
         "lyapunov_checked": None if lyap is None else lyap["checked"],
         "lyapunov_worst_excess": None if lyap is None else lyap["worst_excess"],

@@ -36,7 +36,7 @@ from protocol.scenario.model import SAFETY_RADIUS, RobotConfig
 CONTROLLERS = ("script", "waypoints", "mpc", "dual-mode", "robust", "sbc", "tracking")
 ROOT_CONTROLLERS = ("script", "waypoints")
 TERMINAL_LAWS = ("robust", "sbc", "tracking")
-LIMITS_KEYS = ("v", "w")
+LIMITS_KEYS = ("v", "w", "dv", "dw")
 INVARIANCE_STEPS = 10  # default M of [mpc] invariance_steps (agents/mpc.py)
 MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "invariance_steps")
 ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
@@ -74,7 +74,11 @@ def _limits(defaults: dict, robot: dict, where: str) -> InputBounds | None:
         return None
     v = as_interval(*lookup(table, names, "v", f"{where}.limits"))
     w = as_interval(*lookup(table, names, "w", f"{where}.limits"))
-    return InputBounds(v_min=v[0], v_max=v[1], w_min=w[0], w_max=w[1])
+    rates = {}
+    for key in ("dv", "dw"):
+        value, name = lookup(table, names, key, f"{where}.limits", None)
+        rates[key] = None if value is None else positive(as_number(value, name), name)
+    return InputBounds(v_min=v[0], v_max=v[1], w_min=w[0], w_max=w[1], **rates)
 
 
 def _mpc(defaults: dict, robot: dict, where: str, *, dual: bool, limits: InputBounds | None) -> tuple[MPCParams, str | None]:
@@ -173,6 +177,9 @@ def _script(value: Any, field: str, limits: InputBounds | None) -> tuple[Segment
         positive(duration, f"{field}[{i}].duration")
         if limits is not None and not limits.contains([v, w]):
             raise ScenarioError(f"{field}[{i}]", f"(v, w) = ({v}, {w}) is outside the robot's limits")
+        if segments and limits is not None and limits.rate_violations([[segments[-1].v, segments[-1].w], [v, w]]):
+            raise ScenarioError(f"{field}[{i}]", f"(v, w) = ({v}, {w}) changes from the segment before by more than "
+                                f"the robot's limits.dv / limits.dw allow in one step")
         segments.append(Segment(v=v, w=w, duration=duration))
     return tuple(segments)
 
