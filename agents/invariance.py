@@ -32,9 +32,6 @@ what remains.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +42,7 @@ import numpy as np
 from agents.geometry import cartesian_error
 from agents.mpc import shape_residual
 from agents.types import InputBounds
-from world.buffered import cache_dir, compiled
+from world.buffered import compiled, remembered
 from world.model import unicycle_step
 
 SEARCH, VERIFY = (300, 150), (3000, 1500)  # (inside, on the boundary) per leader input
@@ -182,18 +179,8 @@ def _cached(law, bounds: InputBounds, leader: LeaderMotion) -> TerminalSet:
                                                                  sys.modules[unicycle_step.__module__]))
     material = repr((law.name, law.params, law.dt, law.d, tuple(map(float, law.setpoint)), bounds, leader,
                      SEARCH, VERIFY, BETAS, MARGIN, GRID_RATIO, SEED)).encode()
-    path = cache_dir() / "terminal-sets" / f"{hashlib.sha256(material + sources).hexdigest()[:24]}.json"
-    try:
-        fields = json.loads(path.read_text())
-        return TerminalSet(**{**fields, "leader": leader})
-    except (OSError, ValueError, TypeError):
-        pass
-    found = _largest(law, bounds, leader)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(f".{os.getpid()}.tmp")
-        partial.write_text(json.dumps({k: v for k, v in dataclasses.asdict(found).items() if k != "leader"}))
-        os.replace(partial, path)
-    except OSError:
-        pass  # a read-only cache: computed again next time
-    return found
+
+    def compute() -> dict:
+        return {k: v for k, v in dataclasses.asdict(_largest(law, bounds, leader)).items() if k != "leader"}
+
+    return TerminalSet(**remembered("terminal-sets", material + sources, compute), leader=leader)

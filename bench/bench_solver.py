@@ -1,6 +1,6 @@
 """Dual-mode MPC solve time on paper-c-chain5's follower problems, against a naive baseline.
 
-    make bench-solver            (python -m bench.bench_solver [--scenario FILE] [--repeat N])
+    make bench-solver            (python -m bench.bench_solver [--scenario FILE] [--set K=V] [--repeat N])
 
 1. Closed loop with the project's solver (Gauss-Newton SQP, daqp, buffered calls): every
    follower problem (parameters and warm start) met in the run is recorded.
@@ -138,13 +138,13 @@ def closed_loop_cost(scenario: Scenario, record: RunRecord) -> dict[str, float]:
     return costs
 
 
-def spread(path: str, trials: int) -> None:
+def spread(path: str, trials: int, overrides: list[str] = ()) -> None:
     """The closed-loop cost ratio (project / IPOPT with the same warm start) over random starts:
     is a ratio away from 1 the solver, or which local minimum each one falls into?"""
     from launch.analysis.montecarlo import Draw, perturbed
     from protocol.scenario import load_raw, parse
 
-    raw = load_raw(path, ["defaults.mpc.invariance_steps=0"])
+    raw = load_raw(path, [*overrides, "defaults.mpc.invariance_steps=0"])
     ratios, per_robot = [], {}
     for t, child in enumerate(np.random.SeedSequence(1).spawn(trials)):
         scenario = parse(perturbed(raw, np.random.default_rng(child), Draw()))
@@ -172,6 +172,8 @@ def _stats(ms: list[float]) -> tuple[float, float]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help="override a scenario value, e.g. defaults.mpc.terminal='\"robust\"' (the paper's law)")
     parser.add_argument("--repeat", type=int, default=3, help="solves of each recorded problem per solver")
     parser.add_argument("--trials", type=int, default=20,
                         help="closed loops from random starts (fleet montecarlo's draw) for the spread of the cost ratio")
@@ -180,7 +182,7 @@ def main(argv=None) -> int:
     # constraints (NaN gradients where the robust law's v_j / l_ij terms blow up from a cold
     # start, tens of seconds per problem warm-started); the project's solver on the default
     # problem (with them) is timed on its own closed loop at the end.
-    scenario = load(args.scenario, ["defaults.mpc.invariance_steps=0"])
+    scenario = load(args.scenario, [*args.overrides, "defaults.mpc.invariance_steps=0"])
     mpc_robots = [r for r in scenario.robots if r.mpc is not None]
 
     def solvers(kind, **kw):
@@ -197,8 +199,8 @@ def main(argv=None) -> int:
     costs["warm"] = closed_loop_cost(scenario, closed_loop(scenario, lambda r: warm[r.id]))
     _print_comparison(scenario, problems, times, objectives, costs, repeat=args.repeat)
     if args.trials:
-        spread(args.scenario, args.trials)
-    _default_problem(args.scenario, args.repeat, paper=_stats(times["ours"]))
+        spread(args.scenario, args.trials, args.overrides)
+    _default_problem(args.scenario, args.repeat, paper=_stats(times["ours"]), overrides=args.overrides)
     avoidance_cost(args.repeat)
     return 0
 
@@ -240,10 +242,10 @@ def _print_comparison(scenario, problems, times, objectives, costs, *, repeat) -
               f"warm {cost_warm[rid]:.4f} (ratio {cost_ours[rid] / cost_warm[rid]:.4f})")
 
 
-def _default_problem(path: str, repeat: int, *, paper: tuple[float, float]) -> None:
+def _default_problem(path: str, repeat: int, *, paper: tuple[float, float], overrides: list[str] = ()) -> None:
     """The project's solver on the scenario's own problem (with its invariance constraints),
     against `paper`: (median, p99) ms on the paper's problem (7)-(9)."""
-    default = load(path)
+    default = load(path, list(overrides))
     with_invariance: dict[str, list] = {r.id: [] for r in default.robots if r.mpc is not None}
     solvers = {r.id: FormationOCP(dt=default.dt, setpoint=r.setpoint, params=r.mpc, law=terminal_law(r, default.dt))
                for r in default.robots if r.mpc is not None}

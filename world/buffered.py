@@ -9,12 +9,16 @@ tenth of the time for the SQP's linearisation (measured: docs/performance.md). W
 compiler, or with FLEET_COMPILE=0, it returns f itself (the virtual machine).
 
 `Buffered(f)` calls f through `Function.buffer()` on fixed numpy arrays.
+
+`remembered(kind, material, compute)` keeps a computed result (a terminal set, say:
+agents/invariance.py) in the same cache, so the I/O stays here and the controllers stay pure.
 """
 
 from __future__ import annotations
 
 import fcntl
 import hashlib
+import json
 import logging
 import os
 import shutil
@@ -68,6 +72,26 @@ def compiled(function: ca.Function) -> ca.Function:
                         return function
                     os.replace(partial, library)
     return ca.external(name, str(library))
+
+
+def remembered(kind: str, material: bytes, compute) -> dict:
+    """compute() -> a JSON-able dict, kept in the cache above under the hash of `material` (what it
+    depends on): computed once per machine, read by every later process. An unreadable or
+    unwritable cache means computing again, never a failure."""
+    path = cache_dir() / kind / f"{hashlib.sha256(material).hexdigest()[:24]}.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        pass
+    value = compute()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(f".{os.getpid()}.tmp")
+        partial.write_text(json.dumps(value))
+        os.replace(partial, path)
+    except OSError:
+        pass
+    return value
 
 
 class Buffered:
