@@ -131,6 +131,10 @@ class MPCController:
             result = self.ocp.solve(p=p, guess=self._plan if bounds.rates is None else candidate)
         except (RuntimeError, ValueError, FloatingPointError) as error:  # CasADi reports failures as RuntimeError
             result = OCPResult(candidate, cand_cost, cand_excess, cand_clear, False, f"solver error: {error}", 0.0, 0)
+        if result.success and bounds.rates is not None:  # the QP's tolerance (~1e-6) on the rates taken off
+            within = self._within_rates(result.plan)      # exactly, and the plan weighed is the plan applied
+            cost, excess, _, clear = self.ocp.evaluate(within, p)
+            result = dataclasses.replace(result, plan=within, cost=cost, terminal_excess=excess, clearance=clear)
         intrudes = result.clearance < -self.INTRUSION
         if not result.success:
             used, cost, mode = candidate, cand_cost, "fallback"
@@ -140,9 +144,6 @@ class MPCController:
             used, cost, mode = result.plan, result.cost, "relaxed"
         else:
             used, cost, mode = result.plan, result.cost, "mpc"
-        if used is result.plan and bounds.rates is not None:  # the QP's tolerance (~1e-6) taken off exactly
-            result = dataclasses.replace(result, plan=self._within_rates(result.plan))
-            used = result.plan
         status = result.status if used is result.plan else f"{result.status}; kept warm start"
         if self._left_terminal:
             status, self._left_terminal = f"left X_f (terminal input unsafe); {status}", False

@@ -5,9 +5,10 @@
 Chains of paper-c-chain5's robots, gains and U behind its scripted root: follower j starts at
 (-20 (j - 1) + a, b) with heading c, a uniform in [-6, -1], b in [-3, 3], c in [-0.08, 0.08]
 (seeded). Each chain runs in process (no messaging) with the scenario's settings (the
-slot-tracking terminal law, X_f computed, (9) alone), with input-rate limits added
-(dv = 3, dw = 0.1 per step) and with the paper's robust law (12) as terminal law (its ball
-X_f, invariance_steps = 10: the method before the tracking law), in the same run:
+slot-tracking terminal law, X_f computed, w's rate limited to 0.15 per step, one invariance
+step), without the rate limit (dw = inf, and (9) alone) and with the paper's
+robust law (12) as terminal law (its ball X_f, invariance_steps = 10, no rate limit: the method
+before the tracking law), in the same run:
 
     chain20       20 robots, dt = 0.2, 60 s (the root's last 20 s straight)
     chain64       64 robots, dt = 0.1, 30 s
@@ -38,9 +39,9 @@ from protocol.scenario import load, parse
 
 TEMPLATE = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
 CHAINS = {"chain20": (20, 0.2, 60.0), "chain64": (64, 0.1, 30.0), "chain64-long": (64, 0.1, 100.0)}
-PAPER = {"mpc.terminal": '"robust"', "mpc.invariance_steps": 10}
-RATES = {"limits.dv": 3.0, "limits.dw": 0.1}
-SETTINGS = (("scenario's", None), ("rates dv 3, dw 0.1", RATES), ("paper's robust, M=10", PAPER))
+FREE = {"limits.dw": "inf"}  # no rate limit
+PAPER = {"mpc.terminal": '"robust"', "mpc.invariance_steps": 10, **FREE}
+SETTINGS = (("scenario's", None), ("no rate limit, M=0", {**FREE, "mpc.invariance_steps": 0}), ("paper's robust, M=10", PAPER))
 
 
 def long_chain(n: int, dt: float, duration: float, rng: np.random.Generator, overrides: dict | None = None) -> dict:

@@ -39,7 +39,7 @@ SCENARIO = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "pa
 TERMS = ("h v^2", "-2 K e'", "-K^2 e", "-beta1 tanh(e/eps)")
 SBC_TERMS = ("k1 e_l sin(g)/d", "k2 e_eta l cos(g)/d", "l w_i cos(g)/d", "v_i sin(dtheta)/d")
 SBC_SCENARIO = SCENARIO.parent / "wedge7-sbc.toml"
-PAPER = ['defaults.mpc.terminal="robust"', "defaults.mpc.invariance_steps=10"]
+PAPER = ['defaults.mpc.terminal="robust"', "defaults.mpc.invariance_steps=10", "defaults.limits.dw=inf"]
 
 
 def law_terms(params, dt: float):

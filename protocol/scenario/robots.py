@@ -77,6 +77,8 @@ def _limits(defaults: dict, robot: dict, where: str) -> InputBounds | None:
     rates = {}
     for key in ("dv", "dw"):
         value, name = lookup(table, names, key, f"{where}.limits", None)
+        if value == float("inf"):  # no limit, as if the key were not there
+            value = None
         rates[key] = None if value is None else positive(as_number(value, name), name)
     return InputBounds(v_min=v[0], v_max=v[1], w_min=w[0], w_max=w[1], **rates)
 

@@ -40,3 +40,21 @@ def test_with_rate_limits_no_robot_of_the_chain_exceeds_them_and_they_bind():
 def test_a_script_that_breaks_the_rate_limits_is_refused_naming_its_segment():
     with pytest.raises(ScenarioError, match=r"^robots\.1\.script\[1\]: .*limits\.dv / limits\.dw"):
         load(scenario_path("paper-c-chain5"), ["defaults.limits.dw=0.05"])  # the script turns by 0.1 at once
+
+
+def test_an_infinite_limit_is_no_limit_bit_for_bit():
+    """--set defaults.limits.dw=inf gives back the chain without a rate limit (the paper's), the
+    same commands as a scenario file without the key."""
+    from launch.analysis.runner import run_in_process
+    from launch.analysis.summary import cmd_sha256
+    from protocol.scenario import load_raw, parse
+
+    raw = load_raw(scenario_path("paper-c-chain5"), ["scenario.duration=6.0"])
+    del raw["defaults"]["limits"]["dw"]
+    without = parse(raw)
+    infinite = load(scenario_path("paper-c-chain5"), ["scenario.duration=6.0", "defaults.limits.dw=inf"])
+    limited = load(scenario_path("paper-c-chain5"), ["scenario.duration=6.0"])
+    assert infinite.robot("2").limits == without.robot("2").limits and limited.robot("2").limits.dw == 0.15
+    runs = [run_in_process(s) for s in (without, infinite, limited)]
+    hashes = [[cmd_sha256(r.inputs[:, j]) for j in range(5)] for r in runs]
+    assert hashes[0] == hashes[1] and hashes[0] != hashes[2]

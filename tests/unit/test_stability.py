@@ -13,8 +13,13 @@ from tests.support import scenario_path
 CHAIN = str(scenario_path("paper-c-chain5"))
 
 
-def chain_trial(trial: int, invariance_steps: int, seed: int = 1, terminal: str = "robust") -> dict:
-    raw = load_raw(CHAIN, [f"defaults.mpc.invariance_steps={invariance_steps}", f'defaults.mpc.terminal="{terminal}"'])
+def chain_trial(trial: int, invariance_steps: int | None, seed: int = 1, terminal: str = "robust", dw: float | str = "inf") -> dict:
+    """One Monte Carlo trial of the chain; dw = "inf" takes its rate limit away,
+    invariance_steps None keeps the scenario's."""
+    overrides = [f'defaults.mpc.terminal="{terminal}"', f"defaults.limits.dw={dw}"]
+    if invariance_steps is not None:
+        overrides.append(f"defaults.mpc.invariance_steps={invariance_steps}")
+    raw = load_raw(CHAIN, overrides)
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(trial + 1)[trial])
     return run_trial(perturbed(raw, rng, Draw()))
 
@@ -45,12 +50,14 @@ def test_the_invariance_constraints_repair_that_trial():
 
 
 def test_the_tracking_laws_computed_x_f_needs_no_invariance_constraints():
-    """The scenario's own terminal law: X_f computed invariant under it (agents/invariance.py), so
-    (9) alone is enough and the same start decreases at every checked step of robot 2."""
-    robot = chain_trial(1, invariance_steps=0, terminal="tracking")["2"]
-    assert robot["converged"]
-    assert robot["lemma_checked"] >= 5
-    assert robot["lemma_violations"] == 0, robot["lemma_failures"]
+    """The scenario's terminal law without the rate limit: X_f computed invariant under it
+    (agents/invariance.py), so (9) alone is enough and the same start decreases at every checked
+    step of robot 2. With the scenario's rate limit, one invariance step (its own setting)."""
+    for robot in (chain_trial(1, invariance_steps=0, terminal="tracking")["2"],
+                  chain_trial(1, invariance_steps=None, terminal="tracking", dw=0.15)["2"]):
+        assert robot["converged"]
+        assert robot["lemma_checked"] >= 5
+        assert robot["lemma_violations"] == 0, robot["lemma_failures"]
 
 
 def test_lemma_check_catches_a_switch_that_is_not_zero_inside_X_f(monkeypatch):

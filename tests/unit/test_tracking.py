@@ -90,7 +90,7 @@ def test_the_computed_x_f_is_invariant_on_states_it_was_not_computed_from():
 def test_the_papers_ball_is_not_invariant_under_the_robust_law_and_the_check_says_so():
     """The reason for the departure, kept measurable: the same check on a set that fails it."""
     assert check(law(), U, LEADER, 1.0, 8.0)[0] < 0  # a set too large for U: the law would saturate
-    chain = load(scenario_path("paper-c-chain5"), ['defaults.mpc.terminal="robust"'])
+    chain = load(scenario_path("paper-c-chain5"), ['defaults.mpc.terminal="robust"', "defaults.limits.dw=inf"])
     robust = RobustFormationLaw(chain.robot("2").robust, chain.robot("2").setpoint, dt=0.2)
     step = unicycle_step(0.2)
     rng = np.random.default_rng(1)
