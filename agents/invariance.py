@@ -6,7 +6,8 @@ Rao and Scokaert 2000) needs of the terminal set X_f and the terminal law u^T:
   (b) X_f positively invariant under the sampled closed loop x+ = F(x, u^T(x), u_i),
   (c) the stage cost 0 on X_f (lambda of (5) is 0 there: agents/mpc.py), so the decrease
       holds once the candidate of step 2c ends in X_f, which (b) gives.
-The paper's X_f, a ball in the Q-norm, meets none of them by design (docs/paper.md). For the
+The paper's X_f, a ball in the Q-norm, meets (c) but is not chosen to meet (a) and (b), and
+under the robust law it does not (docs/paper.md). For the
 slot-tracking law (agents/tracking.py) the natural coordinates are the offset point's error E
 (which the law shrinks by exp(-k dt) per step whatever the leader does, when the leader applies
 its plan) and the heading error, which the law does not steer and which trails like a trailer's:
@@ -26,7 +27,9 @@ it transmitted, with v_i in `leader_v` and |w_i| <= `leader_w` ([tracking] keys;
 agents/tracking.py: TrackingParams.leader_motion); the sample's leader inputs are the four corners
 of that box, its centre and three draws inside it. Outside it (a leader turning harder, or
 re-planning) nothing is claimed, and the invariance constraints ([mpc] invariance_steps) are
-what remains.
+what remains. Rate limits ([limits] dv, dw) are not part of the check either: with them, the
+appended input of step 2c is held near the MPC's last input and can leave X_f, which one
+invariance step covers (docs/paper.md).
 """
 
 from __future__ import annotations

@@ -34,6 +34,9 @@ from launch.analysis.runner import RunRecord, run_in_process
 from protocol.scenario import Scenario, load
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parent.parent / "launch" / "scenarios" / "paper-c-chain5.toml"
+# The problem both solvers are given: (7)-(9) without invariance constraints or rate limits (the
+# baseline is built from formation_terms, which has neither).
+PAPERS_PROBLEM = ("defaults.mpc.invariance_steps=0", "defaults.limits.dv=inf", "defaults.limits.dw=inf")
 
 
 class OptiIpoptOCP:
@@ -144,7 +147,7 @@ def spread(path: str, trials: int, overrides: list[str] = ()) -> None:
     from launch.analysis.montecarlo import Draw, perturbed
     from protocol.scenario import load_raw, parse
 
-    raw = load_raw(path, [*overrides, "defaults.mpc.invariance_steps=0"])
+    raw = load_raw(path, [*overrides, *PAPERS_PROBLEM])
     ratios, per_robot = [], {}
     for t, child in enumerate(np.random.SeedSequence(1).spawn(trials)):
         scenario = parse(perturbed(raw, np.random.default_rng(child), Draw()))
@@ -182,7 +185,7 @@ def main(argv=None) -> int:
     # constraints (NaN gradients where the robust law's v_j / l_ij terms blow up from a cold
     # start, tens of seconds per problem warm-started); the project's solver on the default
     # problem (with them) is timed on its own closed loop at the end.
-    scenario = load(args.scenario, [*args.overrides, "defaults.mpc.invariance_steps=0"])
+    scenario = load(args.scenario, [*args.overrides, *PAPERS_PROBLEM])
     mpc_robots = [r for r in scenario.robots if r.mpc is not None]
 
     def solvers(kind, **kw):
