@@ -13,10 +13,13 @@ from tests.support import scenario_path
 CHAIN = str(scenario_path("paper-c-chain5"))
 
 
-def chain_trial(trial: int, invariance_steps: int | None, seed: int = 1, terminal: str = "robust", dw: float | str = "inf") -> dict:
-    """One Monte Carlo trial of the chain; dw = "inf" takes its rate limit away,
+def chain_trial(trial: int, invariance_steps: int | None, seed: int = 1, terminal: str = "robust",
+                rate_limits: bool = False) -> dict:
+    """One Monte Carlo trial of the chain, without the scenario's rate limits unless asked;
     invariance_steps None keeps the scenario's."""
-    overrides = [f'defaults.mpc.terminal="{terminal}"', f"defaults.limits.dw={dw}"]
+    overrides = [f'defaults.mpc.terminal="{terminal}"']
+    if not rate_limits:
+        overrides += ["defaults.limits.dv=inf", "defaults.limits.dw=inf"]
     if invariance_steps is not None:
         overrides.append(f"defaults.mpc.invariance_steps={invariance_steps}")
     raw = load_raw(CHAIN, overrides)
@@ -52,9 +55,9 @@ def test_the_invariance_constraints_repair_that_trial():
 def test_the_tracking_laws_computed_x_f_needs_no_invariance_constraints():
     """The scenario's terminal law without the rate limit: X_f computed invariant under it
     (agents/invariance.py), so (9) alone is enough and the same start decreases at every checked
-    step of robot 2. With the scenario's rate limit, one invariance step (its own setting)."""
+    step of robot 2. With the scenario's rate limits, one invariance step (its own setting)."""
     for robot in (chain_trial(1, invariance_steps=0, terminal="tracking")["2"],
-                  chain_trial(1, invariance_steps=None, terminal="tracking", dw=0.15)["2"]):
+                  chain_trial(1, invariance_steps=None, terminal="tracking", rate_limits=True)["2"]):
         assert robot["converged"]
         assert robot["lemma_checked"] >= 5
         assert robot["lemma_violations"] == 0, robot["lemma_failures"]
