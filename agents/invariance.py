@@ -78,12 +78,12 @@ class TerminalSet:
     worst_input_margin: float  # the smallest distance of u^T to U's bounds over the sample (>= 0)
     worst_growth: float  # the largest |t(x+)|^2 / r^2 over the sample (<= 1)
     leader: LeaderMotion
+    d: float = 0.0  # the law's lever
 
     @property
     def shape(self) -> tuple[float, float] | None:
+        """(d, beta) of agents/mpc.py's terminal_shape, or None."""
         return None if self.radius is None else (self.d, self.beta)
-
-    d: float = 0.0
 
 
 _LOOPS: dict[tuple, ca.Function] = {}
