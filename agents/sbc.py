@@ -57,12 +57,6 @@ class SeparationBearingLaw(TerminalLaw):
         self.setpoint = np.array([self.l_d, self.eta_d])  # of the offset point
         self.dt = dt
 
-    def initial_memory(self) -> np.ndarray:
-        return np.zeros(0)
-
-    def memory_symbolic(self, q_i, q_j, u_applied, setpoint):
-        return ca.SX(0, 1)
-
     def symbolic(self, q_i, q_j, memory, u_i, setpoint):
         """(u = [v_j, w_j], singular = 0) on CasADi symbols."""
         k1, k2, d = self.params.k1, self.params.k2, self.params.d

@@ -31,8 +31,8 @@ from world.model import rollout, unicycle_step
 
 
 class TerminalLaw:
-    """Base of the terminal laws (subclasses: `symbolic`, `memory_symbolic`, `initial_memory`,
-    MEMORY, `setpoint`). `control` and `memory_after` evaluate the law on numbers, unsaturated,
+    """Base of the terminal laws (subclasses: `symbolic`, `setpoint`, and for a law with memory
+    MEMORY, `memory_symbolic`, `initial_memory`). `control` and `memory_after` evaluate the law on numbers, unsaturated,
     for single evaluations and tests."""
 
     name = "law"
@@ -40,6 +40,14 @@ class TerminalLaw:
     MEMORY = 0
     setpoint: np.ndarray
     dt: float
+
+    def initial_memory(self) -> np.ndarray:
+        """The memory before the first step (a memoryless law: empty)."""
+        return np.zeros(0)
+
+    def memory_symbolic(self, q_i, q_j, u_applied, setpoint):
+        """The memory after a step, on symbols (a memoryless law: empty)."""
+        return ca.SX(0, 1)
 
     @property
     def cache_key(self) -> tuple:

@@ -91,12 +91,6 @@ class SlotTrackingLaw(TerminalLaw):
     def cache_key(self) -> tuple:
         return type(self), self.params, self.dt, self.d
 
-    def initial_memory(self) -> np.ndarray:
-        return np.zeros(0)
-
-    def memory_symbolic(self, q_i, q_j, u_applied, setpoint):
-        return ca.SX(0, 1)
-
     def slot_point(self, q_i, setpoint):
         """S(q_i): the slot's offset point in the world frame."""
         fx, fy = setpoint[0] + self.d, setpoint[1]
@@ -107,7 +101,7 @@ class SlotTrackingLaw(TerminalLaw):
         """(u = [v_j, w_j], singular = 0) on CasADi symbols."""
         d, dt = self.d, self.dt
         c, s = ca.cos(q_j[2]), ca.sin(q_j[2])
-        offset = ca.vertcat(q_j[0] + d * c, q_j[1] + d * s)
+        offset = ca.vertcat(q_j[0] + d * c, q_j[1] + d * s)  # offset_point (agents/sbc.py), reusing c and s
         target = self.slot_point(unicycle_step(dt)(q_i, u_i), setpoint) - self.decay * (self.slot_point(q_i, setpoint) - offset)
         step = target - offset
         v_j = (c * step[0] + s * step[1]) / dt

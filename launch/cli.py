@@ -160,8 +160,8 @@ def _terminal_set_line(robot, dt: float) -> str:
     m = robot.mpc
     if m.terminal_shape is None:
         return f"X_f = |x_e|_Q <= {m.terminal_radius:g}"
-    law = SlotTrackingLaw(robot.tracking, robot.setpoint, dt=dt)
-    found, lead = terminal_set(law, m.bounds, robot.tracking.leader_motion(m.bounds)), robot.tracking.leader_motion(m.bounds)
+    lead = robot.tracking.leader_motion(m.bounds)
+    found = terminal_set(SlotTrackingLaw(robot.tracking, robot.setpoint, dt=dt), m.bounds, lead)
     d, beta = m.terminal_shape
     return (f"X_f = |[E, {beta:g} d dtheta]| <= {m.terminal_radius:g} (d = {d:g}; computed: on {found.checked} sampled states "
             f"x leader inputs u^T is inside U by >= {found.worst_input_margin:.3f} and |t(x+)|^2 <= {found.worst_growth:.3f} r^2, "
