@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-hosts test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
+.PHONY: demo demo-hosts demo-ros2 test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,17 @@ $(IPROUTE_STAMP): $(STAMP)
 	  echo "iproute2 not installed: the tests on simulated hosts will skip"
 	touch $(IPROUTE_STAMP)
 
+# ROS 2 Kilted's rclpy and messages (the project's extra `ros2`, ~260 MB of PyPI wheels), for the
+# ROS 2 robots; where they cannot be installed the ROS 2 tests say why they skip.
+ROS2_STAMP := $(VENV)/.ros2
+$(ROS2_STAMP): $(STAMP)
+	@$(PY) -m pip install --quiet -e '.[ros2]' >/dev/null 2>&1 || \
+	  echo "ROS 2 wheels (ros-kilted-*) not installed: the ROS 2 tests will skip"
+	touch $(ROS2_STAMP)
+
+# ROS 2 traffic of the demo and the tests stays on this machine, in a domain of its own
+ROS2_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-42}
+
 # The paper's chain as separate processes over Zenoh, its recording checked, and its commands
 # compared bit for bit with the single-process reference run.
 demo: $(STAMP)
@@ -52,8 +63,17 @@ demo-hosts: $(STAMP) $(IPROUTE_STAMP)
 	$(VENV)/bin/fleet compare runs/demo-hosts/summary.json runs/demo-hosts/reference.json
 	$(PY) -m launch.hosts.simulated --run-dir runs/demo-hosts-realtime --mode realtime
 
-# Everything: tests/unit, tests/fleet (processes over loopback), tests/hosts (network namespaces).
-test: $(STAMP) $(CHROMIUM_STAMP) $(IPROUTE_STAMP)
+# Five TurtleBot-class robots through the ROS 2 bridge, against five simulated ROS 2 robots
+# (fleet ros2-sim), in real time: the recording, the summary, the figures.
+demo-ros2: $(ROS2_STAMP)
+	$(ROS2_ENV) $(VENV)/bin/fleet run turtlebot-chain5 --ros2-sim --run-dir runs/demo-ros2
+	$(VENV)/bin/rerun rrd verify runs/demo-ros2/run.rrd
+	$(VENV)/bin/fleet figures runs/demo-ros2
+	@echo "open the recording with: $(VENV)/bin/rerun runs/demo-ros2/run.rrd"
+
+# Everything: tests/unit, tests/fleet (processes over loopback), tests/hosts (network namespaces),
+# tests/ros2 (the bridge with real ROS 2 nodes).
+test: $(STAMP) $(CHROMIUM_STAMP) $(IPROUTE_STAMP) $(ROS2_STAMP)
 	$(PY) -m pytest -q
 
 # The edit loop: tests/unit alone (maths, controllers, scenarios, messages, in-process runs; no

@@ -69,8 +69,9 @@ class TrackingParams:
 
 
 def lever(params: TrackingParams, setpoint: SetPoint) -> float:
-    """d: the given lever, or l^d (at least 1, for a slot on top of its leader)."""
-    return params.d if params.d is not None else max(math.hypot(*setpoint.cartesian), 1.0)
+    """d: the given lever, or l^d (a slot on top of its leader has none: the scenario must give d,
+    protocol/scenario/robots.py)."""
+    return params.d if params.d is not None else math.hypot(*setpoint.cartesian)
 
 
 class SlotTrackingLaw(TerminalLaw):

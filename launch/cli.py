@@ -11,6 +11,7 @@
     fleet world  SCENARIO --connect ENDPOINT --run RUN [--mode ...] [--rtf X] [--expect recorder]
     fleet agent  SCENARIO --connect ENDPOINT --run RUN --robot ID [--mode ...]
     fleet record SCENARIO --connect ENDPOINT --run RUN --out PATH
+    fleet ros2-sim SCENARIO [--robot ID ...]     simulated ROS 2 robots for a scenario's [plant] kind = "ros2"
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
     fleet montecarlo SCENARIO [--trials M] [--seed S] [--offset R] [--heading A] [--workers W] [--out DIR]
 
@@ -71,8 +72,9 @@ def _run_parsers(sub) -> None:
     run = sub.add_parser("run", help="run a scenario: the fleet over Zenoh, or --in-process")
     _scenario_args(run)
     run.add_argument("--in-process", action="store_true", help="the single-process reference runner")
-    run.add_argument("--mode", choices=MODES, default="lockstep")
+    run.add_argument("--mode", choices=MODES, help="default: lockstep, or realtime for ROS 2 robots ([plant] kind = \"ros2\")")
     run.add_argument("--rtf", type=float, default=1.0, help="real-time factor in realtime mode (2 = twice as fast)")
+    run.add_argument("--ros2-sim", action="store_true", help="also start simulated ROS 2 robots (fleet ros2-sim) for a ROS 2 plant")
     run.add_argument("--record", type=Path, help="recording path (default RUN_DIR/run.rrd)")
     run.add_argument("--summary", type=Path, help="summary JSON path (default RUN_DIR/summary.json)")
     run.add_argument("--run-dir", type=Path, help="run directory (default runs/<scenario>-<timestamp>-<id>/)")
@@ -117,6 +119,9 @@ def _piece_parsers(sub) -> None:
     _scenario_args(record)
     _bus_args(record)
     record.add_argument("--out", type=Path, required=True)
+    sim = sub.add_parser("ros2-sim", help="simulated ROS 2 robots: cmd_vel in, odom out (world/ros2/sim.py)")
+    _scenario_args(sim)
+    sim.add_argument("--robot", action="append", default=[], help="simulate only this robot (repeatable; default all)")
 
 
 def _analysis_parsers(sub) -> None:
@@ -174,6 +179,16 @@ def cmd_run(args) -> int:
         return _in_process(args, scenario)
     if not args.rtf > 0:
         return _usage("fleet run: --rtf must be > 0")
+    if scenario.plant.ros2:
+        if args.mode == "lockstep":
+            return _usage("fleet run: ROS 2 robots run in real time only (they cannot be held still for the slowest agent): "
+                          "--mode realtime, or leave --mode out")
+        if args.rtf != 1.0:
+            return _usage("fleet run: ROS 2 robots run on the wall clock: --rtf must be 1")
+        args.mode = "realtime"
+    elif args.ros2_sim:
+        return _usage('fleet run: --ros2-sim needs a scenario with [plant] kind = "ros2"')
+    args.mode = args.mode or "lockstep"
     if args.place:
         scenario = _placed(scenario, args.place)
     if scenario.placement and not args.listen:
@@ -190,7 +205,7 @@ def cmd_run(args) -> int:
     try:
         return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
                          rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
-                         secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys)
+                         secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys, ros2_sim=args.ros2_sim)
     except HostKeyError as error:
         return _usage(f"fleet run: {error}")
 
@@ -242,10 +257,16 @@ def _endpoint_ok(endpoint: str) -> bool:
 
 
 def cmd_piece(args) -> int:
-    """fleet router | world | agent | record: launch/pieces.py."""
+    """fleet router | world | agent | record | ros2-sim: launch/pieces.py."""
     from launch.pieces import run_piece
 
-    return run_piece(args, None if args.command == "router" else load(args.scenario, args.overrides))
+    scenario = None if args.command == "router" else load(args.scenario, args.overrides)
+    if args.command == "ros2-sim":
+        if not scenario.plant.ros2:
+            return _usage(f'fleet ros2-sim: {args.scenario} has no [plant] kind = "ros2"')
+        if unknown := [r for r in args.robot if r not in {x.id for x in scenario.robots}]:
+            return _usage(f"fleet ros2-sim: --robot {unknown[0]!r} is not a robot of {scenario.name}")
+    return run_piece(args, scenario)
 
 
 def cmd_keys(args) -> int:
@@ -346,7 +367,7 @@ def cmd_montecarlo(args) -> int:
 
 
 COMMANDS = {"check": cmd_check, "run": cmd_run, "keys": cmd_keys, "host": cmd_host, "router": cmd_piece, "world": cmd_piece,
-            "agent": cmd_piece, "record": cmd_piece, "list": cmd_list, "figures": cmd_figures, "montecarlo": cmd_montecarlo,
+            "agent": cmd_piece, "record": cmd_piece, "ros2-sim": cmd_piece, "list": cmd_list, "figures": cmd_figures, "montecarlo": cmd_montecarlo,
             "compare": cmd_compare}
 
 

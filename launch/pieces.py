@@ -1,4 +1,4 @@
-"""The bodies of `fleet router | world | agent | record`: one process of a distributed run each.
+"""The bodies of `fleet router | world | agent | record | ros2-sim`: one process of a distributed run each.
 
 Each installs its stop handling first (a stop may come at any moment from then on), dies with
 its parent, opens its Zenoh session (router endpoint, credentials, TLS) and runs its loop.
@@ -33,6 +33,11 @@ def run_piece(args, scenario) -> int:
             from launch.local.router import run_router
 
             run_router(listen=args.listen, log=log, config=args.config)
+            return 0
+        if args.command == "ros2-sim":  # simulated ROS 2 robots: no Zenoh, only ROS 2
+            from world.ros2.sim import run_sim
+
+            run_sim(scenario, args.robot or [r.id for r in scenario.robots], log)
             return 0
         session = _connect(args, scenario, log)
         if session is None:
@@ -73,7 +78,19 @@ def _connect(args, scenario, log):
 def _world(args, scenario, *, session, keys, log, stop) -> int:
     from world.process import World, WorldAbort
 
-    world = World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf, expect=tuple(args.expect))
+    plant = None
+    if scenario.plant.ros2:
+        from world.ros2.bridge import Ros2Plant
+
+        plant = Ros2Plant(scenario, log)
+    try:
+        world = World(scenario=scenario, keys=keys, session=session, log=log, mode=args.mode, rtf=args.rtf, expect=tuple(args.expect),
+                      plant=plant)
+    except ValueError as error:
+        if plant is not None:
+            plant.close()
+        print(f"fleet world: {error}", file=sys.stderr)
+        return 2
     try:
         world.run()
     except WorldAbort as error:

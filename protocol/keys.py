@@ -151,3 +151,49 @@ class HostKeys:
         return f"{HOSTS}/launcher/{instance}"
 
     LAUNCHER_ANY = f"{HOSTS}/launcher/*"
+
+
+# ---------------------------------------------------------------- ROS 2 (world/ros2/: the ROS 2 plant)
+@dataclass(frozen=True)
+class Ros2Names:
+    """The ROS 2 names of a ROS 2 plant ([plant] in a scenario): each robot's velocity command
+    and odometry under its namespace (the robot's own topics, as TurtleBots, Clearpath robots and
+    Gazebo's diff-drive plugin name them), and the fleet's own topics for RViz and monitoring,
+    under `fleet_namespace`, in the fixed frame `frame`:
+
+        <namespace>/cmd_vel               bridge -> robot     geometry_msgs/Twist or TwistStamped
+        <namespace>/odom                  robot -> bridge     nav_msgs/Odometry
+        <fleet>/plan/<robot>              bridge -> RViz      nav_msgs/Path: the robot's predicted plan
+        <fleet>/markers                   bridge -> RViz      visualization_msgs/MarkerArray: robots, slots, safety rings
+        <fleet>/status                    bridge -> monitors  std_msgs/String: JSON, each robot's mode and errors, per step
+        <fleet>/events                    bridge -> monitors  std_msgs/String: JSON, one per event (time-out, bad odometry)
+    """
+
+    namespace: str = "/robot{robot}"  # "{robot}" becomes the robot's id (a ROS 2 name cannot start with a digit)
+    cmd_vel: str = "cmd_vel"
+    odom: str = "odom"
+    fleet_namespace: str = "/fleet"
+
+    def robot_namespace(self, robot: str, own: str | None = None) -> str:
+        return own if own is not None else self.namespace.format(robot=robot)
+
+    def cmd_topic(self, namespace: str) -> str:
+        return f"{namespace.rstrip('/')}/{self.cmd_vel}"
+
+    def odom_topic(self, namespace: str) -> str:
+        return f"{namespace.rstrip('/')}/{self.odom}"
+
+    def plan_topic(self, robot: str) -> str:
+        return f"{self.fleet_namespace}/plan/robot{robot}"
+
+    @property
+    def markers_topic(self) -> str:
+        return f"{self.fleet_namespace}/markers"
+
+    @property
+    def status_topic(self) -> str:
+        return f"{self.fleet_namespace}/status"
+
+    @property
+    def events_topic(self) -> str:
+        return f"{self.fleet_namespace}/events"

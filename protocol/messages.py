@@ -26,6 +26,7 @@ process receives, and the checks in the common case cost a few microseconds.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -34,7 +35,7 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 MAX_PAYLOAD = 64 * 1024  # bytes; the largest real message (the poses of 64 robots) is under 2 KiB
 MAX_STEP = 10**9
 MAX_ENTRIES = 4096  # entries of a map (robots of a run); the payload limit bounds it too
@@ -42,7 +43,7 @@ REASONS = ("size", "msgpack", "structure", "schema", "type", "fields", "value", 
 MODES = ("script", "feedback", "mpc", "terminal", "relaxed", "fallback", "singular")
 LEADER_PLAN = ("received", "zeros", "shifted", "lost", "none")
 AVOID = ("off", "clear", "active", "relaxed")  # agents/dualmode.py
-CLOCK_PHASES = ("start", "done", "abort")
+CLOCK_PHASES = ("start", "done", "abort", "event")
 ERROR_KEYS = ("dx", "dy", "dtheta", "l", "eta")
 WORLD = "world"
 
@@ -125,7 +126,9 @@ class Clock(Message):
     or "abort" (with `detail`). late/missing: per-robot command counts (real-time mode);
     rejected: bad messages the world dropped, by reason; lost: robots whose liveliness token
     vanished, with the step at which the world noticed (the last loss of each); rejoined:
-    robots that came back after a loss, with the step (the last return of each)."""
+    robots that came back after a loss, with the step (the last return of each); plant: events
+    at the plant's boundary by reason (a ROS 2 plant's rejected odometry, command time-outs).
+    "event": something at the plant's boundary, said in `detail` (a time-out, bad odometry)."""
 
     TYPE: ClassVar[str] = "clock"
     phase: str
@@ -136,6 +139,7 @@ class Clock(Message):
     lost: dict[str, int]
     rejoined: dict[str, int]
     detail: str
+    plant: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
 TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Pose, Poses, Decision, Clock)}
@@ -186,7 +190,8 @@ def encode(message: Message) -> bytes:
                     clearance=None if message.clearance is None else float(message.clearance), near=list(message.near))
     elif isinstance(message, Clock):
         body.update(phase=message.phase, steps=message.steps, late=dict(message.late), missing=dict(message.missing),
-                    rejected=dict(message.rejected), lost=dict(message.lost), rejoined=dict(message.rejoined), detail=message.detail)
+                    rejected=dict(message.rejected), lost=dict(message.lost), rejoined=dict(message.rejoined), detail=message.detail,
+                    plant=dict(message.plant))
     else:
         raise TypeError(type(message))
     return msgpack.packb(body, use_bin_type=True)
@@ -286,7 +291,7 @@ _KEYS = {
     "poses": frozenset((*_COMMON, "poses", "applied", "cmd_latency_ms")),
     "decision": frozenset((*_COMMON, "u", "plan", "mode", "cost", "solve_ms", "status", "errors", "leader_plan", "step_ms",
                            "cpu_s", "rejected", "avoid", "clearance", "near")),
-    "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "rejoined", "detail")),
+    "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "rejoined", "detail", "plant")),
 }
 
 
@@ -343,7 +348,8 @@ def _clock(body: dict, subject: str, rows) -> Clock:
     return Clock(k=k, t=t, sender=sender, stamp_ns=stamp, phase=_str(body["phase"], "phase", CLOCK_PHASES),
                  steps=_int(body["steps"], "steps"), late=_counts(body["late"], "late"),
                  missing=_counts(body["missing"], "missing"), rejected=_counts(body["rejected"], "rejected"),
-                 lost=_counts(body["lost"], "lost"), rejoined=_counts(body["rejoined"], "rejoined"), detail=_str(body["detail"], "detail", limit=1024))
+                 lost=_counts(body["lost"], "lost"), rejoined=_counts(body["rejoined"], "rejoined"), detail=_str(body["detail"], "detail", limit=1024),
+                 plant=_counts(body["plant"], "plant"))
 
 
 _DECODERS = {"pose": _pose, "poses": _poses, "decision": _decision, "clock": _clock}

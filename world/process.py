@@ -15,6 +15,12 @@ once, at the deadline (no wake-up per robot); a cmd(k) that arrives after its st
 integrated counts as late, one that never arrives as missing. (Lockstep reads them as they
 come: it waits for the last one.)
 
+The plant (world/plant.py) is what the world drives: by default it integrates (1) itself; with
+a scenario's [plant] kind = "ros2" it is the bridge to ROS 2 robots (world/ros2/), real time
+only, which forwards each decision as a velocity command as it arrives, holds a missing one
+for at most plant.cmd_timeout and then commands zero (an event), and publishes no Pose of a
+robot whose odometry is stale (it is commanded zero until its odometry is fresh again).
+
 Robot loss: the world watches every robot's liveliness token (keyed by instance, so a second
 process cannot mask a dead one). When a robot's last token vanishes it is lost: in real time
 its body is held still (v = w = 0) and the run goes on for everyone else; a new instance of it
@@ -36,7 +42,7 @@ from protocol.keys import WORLD, Keys
 from protocol.lifecycle import GcWatch, SchedProbe, instance_id, settle_memory
 from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, now_ns
 from protocol.scenario import Scenario
-from world.model import step_poses
+from world.plant import SimulatedPlant
 
 
 class WorldAbort(RuntimeError):
@@ -45,8 +51,11 @@ class WorldAbort(RuntimeError):
 
 class World:
     def __init__(self, *, scenario: Scenario, keys: Keys, session: zenoh.Session, log: logging.Logger,
-                 mode: str = "lockstep", rtf: float = 1.0, expect: tuple[str, ...] = (), timeout: float = 60.0):
+                 mode: str = "lockstep", rtf: float = 1.0, expect: tuple[str, ...] = (), timeout: float = 60.0, plant=None):
         self.scenario, self.keys, self.session, self.log = scenario, keys, session, log
+        self.plant = plant if plant is not None else SimulatedPlant(scenario)
+        if self.plant.realtime_only and mode != "realtime":
+            raise ValueError(f"a {scenario.plant.kind} plant runs in real time only (--mode realtime)")
         self.mode, self.rtf, self.timeout = mode, rtf, timeout
         self.ids = tuple(r.id for r in scenario.robots)
         self.leaders = {r.id: r.leader for r in scenario.robots}
@@ -72,6 +81,9 @@ class World:
         self.lost: dict[str, int] = {}  # robot -> step at which its last token vanished
         self.lost_ns: dict[str, int] = {}
         self.rejoined: dict[str, int] = {}  # robot -> step at which an instance of it came back after a loss
+        self._last_cmd_ns = {rid: 0 for rid in self.ids}  # wall ns the robot's last decision came in
+        self.silent: set[str] = set()  # robots commanded zero after the plant's command time-out
+        self.timeouts = {rid: 0 for rid in self.ids}
         self.duplicates = 0  # tokens of a second instance of a live robot (it refuses to run: agents/process.py)
         self.k = 0
         self.loop_s: float | None = None
@@ -97,7 +109,8 @@ class World:
     def _clock(self, k: int, phase: str, detail: str = "") -> None:
         message = Clock(k=k, t=k * self.scenario.dt, sender=WORLD, stamp_ns=now_ns(), phase=phase,
                         steps=self.scenario.steps, late=self.late, missing=self.missing,
-                        rejected=self.rejections.nonzero(), lost=self.lost, rejoined=self.rejoined, detail=detail)
+                        rejected=self.rejections.nonzero(), lost=self.lost, rejoined=self.rejoined, detail=detail,
+                        plant=self.plant_counts())
         self._clock_pub.put(encode(message))
         if phase in ("done", "abort"):
             # the process closes its session next, and a close can drop what is still in Zenoh's
@@ -106,16 +119,36 @@ class World:
             # good run. Give the queue time to drain.
             time.sleep(self.FINAL_LINGER)
 
-    def _publish_poses(self, k: int, poses: np.ndarray, applied: np.ndarray | None) -> None:
-        """Each robot's Pose (its own and its leader's, measured now), then one Poses for observers."""
+    def plant_counts(self) -> dict[str, int]:
+        """Events at the plant's boundary by reason (a ROS 2 plant's rejected odometry, its
+        command time-outs); none for the simulated plant."""
+        counts = dict(self.plant.counts())
+        if any(self.timeouts.values()):
+            counts["cmd_timeout"] = sum(self.timeouts.values())
+        return counts
+
+    def event(self, k: int, detail: str) -> None:
+        """Something at the plant's boundary an operator must see: logged, and put on the clock
+        key as an "event" (the recorder writes it into the recording)."""
+        self.log.warning("step %d: %s", k, detail)
+        self._clock(k, "event", detail)
+        self.plant.say(detail)
+
+    def _publish_poses(self, k: int, poses: np.ndarray, applied: np.ndarray | None, fresh: np.ndarray) -> None:
+        """Each robot's Pose (its own and its leader's, measured now), then one Poses for
+        observers. A robot whose own or leader's pose is not fresh (stale odometry) gets none."""
         t = k * self.scenario.dt
         q = {rid: tuple(map(float, poses[n])) for n, rid in enumerate(self.ids)}
+        index = self._index
         for n, rid in enumerate(self.ids):
             u = None if applied is None else (float(applied[n, 0]), float(applied[n, 1]))
             leader = self.leaders[rid]
+            if not fresh[n] or (leader and not fresh[index[leader]]):
+                continue
             measured = {leader: q[leader]} if leader else {}
             if rid in self.sensing:
                 reach, others = self.sensing[rid]
+                others = others[fresh[others]]
                 near = others[np.hypot(*(poses[others, :2] - poses[n, :2]).T) <= reach] if len(others) else others
                 measured.update((self.ids[m], q[self.ids[m]]) for m in near)
             message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=q[rid], u_applied=u, measured=measured)
@@ -161,6 +194,13 @@ class World:
             self.rejections.add(error, key)
             return
         self._cmds[cmd.k][robot] = (np.array(cmd.u), received_ns, cmd.stamp_ns)
+        self._last_cmd_ns[robot] = received_ns
+        if self.plant.forwards and cmd.k == current and self._applied == current:
+            self.plant.command(self._index[robot], self._cmds[cmd.k][robot][0], received_ns)
+            if robot in self.silent:
+                self.silent.discard(robot)
+                self.event(current, f"robot {robot} commands again")
+        self.plant.observe(cmd.k, cmd)
 
     def _liveliness(self, key: str, appeared: bool, received_ns: int) -> None:
         parsed = self.keys.parse_alive(key)
@@ -182,6 +222,10 @@ class World:
                 self.lost[ident], self.lost_ns[ident] = self.k, received_ns
                 self.log.error("robot %s lost at step %d: its liveliness token vanished", ident, self.k)
 
+    @property
+    def _index(self) -> dict[str, int]:
+        return self.__dict__.setdefault("_index_map", {rid: n for n, rid in enumerate(self.ids)})
+
     def alive(self, rid: str) -> bool:
         return bool(self.instances.get(("robot", rid)))
 
@@ -196,12 +240,16 @@ class World:
             self._drain(0.1, 0)
         self.lost.clear()
         self.rejoined.clear()
+        try:
+            self.plant.wait_ready(self.timeout)  # a ROS 2 plant: every robot's odometry is in
+        except TimeoutError as error:
+            raise WorldAbort(str(error)) from None
         self.ready_ns = time.monotonic_ns()
         self.log.info("all %d robots%s are up", len(self.ids), " and " + ", ".join(self.expect) if self.expect else "")
 
     def run(self) -> np.ndarray:
         self.inbox.watch_liveliness(self.session, self.keys.all_alive)
-        if self.mode == "realtime":
+        if self.mode == "realtime" and not self.plant.forwards:
             self.tap.subscribe(self.session, self.keys.all_decisions)
         else:
             self.inbox.subscribe(self.session, self.keys.all_decisions)
@@ -211,11 +259,11 @@ class World:
             self.wait_for_participants()
             return self._loop()
         finally:
+            self.plant.close()  # a ROS 2 plant: every robot commanded to zero, whatever ended the run
             token.undeclare()
 
     def _loop(self) -> np.ndarray:
         dt, K = self.scenario.dt, self.scenario.steps
-        poses = np.array([r.pose for r in self.scenario.robots], dtype=np.float64)
         held = np.zeros((len(self.ids), 2))
         applied = None
         settle_memory()
@@ -224,7 +272,10 @@ class World:
         self.start_ns = time.monotonic_ns()
         for k in range(K):
             self.k = k
-            self._publish_poses(k, poses, applied)
+            poses, fresh = self.plant.measure(k)
+            for detail in self.plant.drain_events():
+                self.event(k, detail)
+            self._publish_poses(k, poses, applied, fresh)
             out_mono, out_wall = time.monotonic_ns(), time.time_ns()
             cpu, wait, steal = self._probe.read()
             deadline_ns = 0
@@ -236,7 +287,7 @@ class World:
             elif self.mode == "lockstep":
                 inputs = self._wait_lockstep(k)
             else:
-                inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf)
+                inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf, fresh)
                 deadline_ns = self._deadline_ns
             arrivals = [t for _, t, _ in self._cmds.get(k, {}).values()]
             self.trace[k] = (out_mono, out_wall, max(arrivals, default=0), deadline_ns, cpu, wait)
@@ -247,9 +298,10 @@ class World:
             # from the poses going out to each command coming in, both on this host's clock (a
             # sender's stamp is its own host's clock: never compared with ours)
             self._latency_ms = {rid: (recv - out_wall) / 1e6 for rid, (_, recv, _) in self._cmds.pop(k, {}).items()}
-            poses = step_poses(poses, inputs, dt)
+            self.plant.apply(k, inputs)
         self.k = K
-        self._publish_poses(K, poses, applied)  # the robots end on it: from here a vanishing token is no loss
+        poses, fresh = self.plant.measure(K)
+        self._publish_poses(K, poses, applied, fresh)  # the robots end on it: from here a vanishing token is no loss
         self._finish_counts(K)
         self.loop_s = time.monotonic() - start
         self._clock(K, "done")
@@ -281,6 +333,7 @@ class World:
             "world_cpu_ms": deltas(cpu, 1e6), "world_wait_ms": deltas(wait, 1e6), "steal_ms": deltas(self.steal[:n], 1.0),
             "gc": {"collections": self.gc.counts, "slow": [{"ns": t, "generation": g, "ms": ms} for t, g, ms in self.gc.slow]},
             "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()},
+            "plant": self.plant.report(),
         }
 
     def _wait_lockstep(self, k: int) -> np.ndarray:
@@ -298,9 +351,12 @@ class World:
             self._drain(0.5 if self.mode == "lockstep" else 0.005, k)  # real time: the decisions wait in the tap
         return np.array([self._cmds[k][rid][0] for rid in self.ids])
 
-    def _wait_realtime(self, k: int, held: np.ndarray, deadline: float) -> np.ndarray:
+    def _wait_realtime(self, k: int, held: np.ndarray, deadline: float, fresh: np.ndarray) -> np.ndarray:
         """Integrate with the commands that are in at the deadline (the inbox meanwhile carries
-        only liveliness events; the decisions are read from the tap once, now)."""
+        only liveliness events; the decisions are read from the tap once, now). A plant that
+        forwards commands as they arrive reads them from the inbox instead, one by one. A
+        missing command is held (for at most the plant's hold_s since the robot's last one,
+        then zero); a robot without a fresh pose, or lost, is commanded zero."""
         self._deadline_ns = time.time_ns() + int((deadline - time.monotonic()) * 1e9)
         while (remaining := deadline - time.monotonic()) > 0:
             item = self.inbox.get(remaining)
@@ -309,15 +365,24 @@ class World:
         self._drain(0, k)  # liveliness, then every decision that is in
         got = self._cmds.get(k, {})
         inputs = held.copy()
+        hold_ns = None if self.plant.hold_s is None else self.plant.hold_s * 1e9
+        now = time.time_ns()
         for n, rid in enumerate(self.ids):
             if rid in got:
                 inputs[n] = got[rid][0]
-            elif not self.alive(rid):
+            elif not self.alive(rid) or not fresh[n]:
                 inputs[n] = 0.0  # a lost robot is held still until an instance of it is back
             else:
                 self.missing[rid] += 1  # becomes `late` if it still arrives
                 self._overdue[rid].add(k)
                 self._overdue[rid].discard(k - 100)  # a command 10 s late is gone: the set stays small
+                if hold_ns is not None and now - self._last_cmd_ns[rid] > hold_ns:
+                    inputs[n] = 0.0  # the plant's command time-out: zero, never a stale command
+                    if rid not in self.silent:
+                        self.silent.add(rid)
+                        self.timeouts[rid] += 1
+                        self.event(k, f"robot {rid}: no command for {(now - self._last_cmd_ns[rid]) / 1e6:.0f} ms "
+                                      f"(time-out {self.plant.hold_s:g} s): commanded zero")
         return inputs
 
     def _finish_counts(self, K: int) -> None:

@@ -258,6 +258,9 @@ def format_summary(summary: dict) -> str:
                           if r.get("string") and r["string"]["string_gain"] is not None)
         lines.append(f"string gain (peak position error after the root's first manoeuvre / the first follower's): "
                      f"max {gain['max']:.2f} (robot {gain['robot']}); {peaks}")
+    if (plant := summary.get("plant")) is not None:
+        events = ", ".join(f"{reason} {n}" for reason, n in sorted(plant["events"].items())) or "none"
+        lines.append(f"plant {plant['kind']}: events at the boundary: {events}")
     unsafe = summary.get("unsafe_pairs") or []
     lines.append("closer than the safety distance: " + ("none" if not unsafe else f"{len(unsafe)} pairs"))
     for pair in unsafe[:10]:

@@ -56,6 +56,7 @@ class Launch:
     certificates: TLSFiles | None
     security: Security | None
     router_config: Path | None
+    ros2_sim: bool = False
 
     @property
     def keys(self) -> Keys:
@@ -86,7 +87,7 @@ class Launch:
 
 def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
               run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool, secure: bool = True,
-              tls: bool = False, listen: str | None = None, key_dir: Path | None = None) -> int:
+              tls: bool = False, listen: str | None = None, key_dir: Path | None = None, ros2_sim: bool = False) -> int:
     """`listen` (tcp/ADDR:PORT or tls/...): the endpoint other hosts reach this host's router at,
     needed when the scenario places pieces on other hosts; `key_dir`: their host keys."""
     placement = {host: list(pieces) for host, pieces in scenario.placement}
@@ -96,6 +97,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
     launch = _prepare(scenario, scenario_path, overrides, mode=mode, rtf=rtf, run_dir=run_dir, record=record,
                       summary_path=summary_path, secure=secure, tls=tls, listen=listen, key_dir=key_dir,
                       placement=placement, host_keys=host_keys)
+    launch.ros2_sim = ros2_sim
     supervisor = Supervisor(launch.run_dir)
     print(f"run {launch.run_id}: {len(scenario.robots)} robots, {mode}, router {launch.endpoint}{' and ' + listen if listen else ''}, "
           f"run directory {launch.run_dir}", file=sys.stderr)
@@ -165,6 +167,9 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
             args, host = launch.piece("recorder", ["record", "--out", launch.here("recorder", str(launch.record), "{run}/run.rrd")],
                                       "recorder")
             recorder = supervisor.start("recorder", args, host=host)
+            if launch.ros2_sim:  # the robots first: the world waits for their odometry
+                supervisor.start("ros2-sim", ["ros2-sim", launch.scenario_path, *(a for o in launch.overrides for a in ("--set", o))],
+                                 fork=True)
             for r in scenario.robots:
                 args, host = launch.piece(r.id, ["agent", "--robot", r.id, "--mode", launch.mode, "--rtf", str(launch.rtf)],
                                           f"robot-{r.id}")
@@ -179,7 +184,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
             settle_memory()
             outcome = watch.run(world)
             if outcome == "done":
-                supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder", "spawner")], timeout=10.0)
+                supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder", "spawner", "ros2-sim")],
+                                timeout=10.0)
                 supervisor.wait([recorder], timeout=30.0)
                 bus.pump(0.2)
         except Stop as stop:

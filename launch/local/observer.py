@@ -33,7 +33,8 @@ class BusRecord:
         self.cpu_s: dict[str, list[tuple[int, float]]] = {rid: [] for rid in self.ids}  # (k, cpu_s): first and last
         self.leader_sources = {rid: ["missing"] * K for rid in self.ids}  # telemetry's leader_plan, per step
         self.latency_ms: dict[str, list[float]] = {rid: [] for rid in self.ids}  # the world's, per command
-        self.clock = None  # last clock message
+        self.clock = None  # last clock message (start, done or abort)
+        self.events: list[tuple[int, str]] = []  # (step, what): the world's events at the plant's boundary
         self.progress = 0  # the latest step whose pose was seen
         self.progress_at: float | None = None  # and when
         self.started_at = self.finished_at = None
@@ -59,7 +60,9 @@ class BusRecord:
             return
         family, subject, message = observed
         K = self.scenario.steps
-        if family == "clock":
+        if family == "clock" and message.phase == "event":
+            self.events.append((message.k, message.detail))
+        elif family == "clock":
             self.clock = message
             if message.phase == "start":
                 self.started_at = time.monotonic()

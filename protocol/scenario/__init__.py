@@ -4,6 +4,7 @@
     fields.py   ScenarioError and typed access to raw tables (every error names its field)
     robots.py   one [[robots]] table, with the defaults merged in
     parse.py    the whole file: robots, graph, faults, supervision, placement, obstacles
+    plant.py    [plant]: simulated robots, or ROS 2 robots through the bridge
     files.py    load (TOML + `--set` overrides + parse), dumps
 
 docs/scenarios.md is the reference of the format.

@@ -64,7 +64,7 @@ def dumps(raw: dict) -> str:
         return repr(v)
 
     lines = []
-    sections = ("scenario", "defaults", "faults", "supervision", "placement")
+    sections = ("scenario", "defaults", "faults", "supervision", "placement", "plant")
     for section in sections:
         table = raw.get(section)
         if not isinstance(table, dict):

@@ -16,6 +16,7 @@ from agents.script import Segment
 from agents.tracking import TrackingParams
 from agents.types import InputBounds
 from agents.waypoints import Route
+from protocol.keys import Ros2Names
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,69 @@ class Supervision:
     rejoin_within: float = 5.0  # s: real time, how long an agent that lost sight of the world waits for it to come back
 
 
+PLANT_KINDS = ("simulated", "ros2")
+TWISTS = ("Twist", "TwistStamped")
+
+
+@dataclass(frozen=True)
+class PlantRobot:
+    """One robot of a ROS 2 plant: its namespace, the frame its odometry is in (header.frame_id),
+    and that frame's pose in the fleet's frame (x, y in m, theta in rad; (0, 0, 0): the same
+    frame, as for simulated robots or robots localised in one map; a robot whose odometry
+    starts at zero where it stands has its start pose here)."""
+
+    namespace: str
+    odom_frame: str
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class SimulatedRobot:
+    """What `fleet ros2-sim` adds to the unicycle (1) of each robot it simulates: Gaussian noise
+    on the odometry's position (std, m) and heading (rad), the odometry's latency (s), a
+    first-order actuator lag (time constant, s; 0: none), its odometry rate (Hz), and its own
+    command time-out (s, as a robot's base controller has: no cmd_vel for that long, it stops)."""
+
+    noise: float = 0.0
+    heading_noise: float = 0.0
+    latency: float = 0.0
+    lag: float = 0.0
+    rate: float = 50.0
+    cmd_timeout: float = 0.5
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Plant:
+    """What the robots are. "simulated" (default): the world process integrates (1). "ros2": the
+    world process is a bridge to ROS 2 robots (world/ros2/): their poses from odometry, their
+    inputs as velocity commands; real time only.
+    scale: metres per scenario unit of length (speeds are scaled alike, angles and w are not);
+    cmd_timeout: s a robot's agent may be silent before the bridge commands it zero;
+    odom_timeout: s after which a robot's odometry is stale; jump: odometry that moved further
+    than `jump` times the robot's top speed times the time since the last accepted one (plus
+    jump_slack, scenario units) is rejected."""
+
+    kind: str = "simulated"
+    frame: str = "odom"
+    scale: float = 1.0
+    twist: str = "Twist"
+    cmd_timeout: float = 0.5
+    odom_timeout: float = 0.5
+    jump: float = 2.0
+    jump_slack: float = 0.05
+    names: Ros2Names = Ros2Names()
+    robots: tuple[tuple[str, PlantRobot], ...] = ()
+    sim: SimulatedRobot = SimulatedRobot()
+
+    @property
+    def ros2(self) -> bool:
+        return self.kind == "ros2"
+
+    def robot(self, robot_id: str) -> PlantRobot:
+        return dict(self.robots).get(robot_id) or PlantRobot(namespace=self.names.robot_namespace(robot_id), odom_frame=self.frame)
+
+
 LEAD_STEPS = 3  # see Scenario.sensing_reach
 PIECES = ("world", "recorder")  # what a placement may name besides robot ids
 
@@ -115,6 +179,7 @@ class Scenario:
     supervision: Supervision = Supervision()
     placement: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (host, pieces): where `fleet run` starts them
     obstacles: tuple[Obstacle, ...] = ()
+    plant: Plant = Plant()
 
     def host_of(self, piece: str) -> str | None:
         """The host a piece (a robot id, "world" or "recorder") is placed on; None: the launcher's."""

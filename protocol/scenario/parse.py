@@ -12,6 +12,7 @@ Layout (docs/scenarios.md has the full reference):
     [[robots]]         id, pose, controller, leader, setpoint | polar_setpoint, script | waypoints, speed, gap,
                        and optional limits / mpc / robust / sbc / tracking / safety tables overriding the defaults
     [[obstacles]]      center, radius
+    [plant]            kind = "simulated" | "ros2", and a ROS 2 plant's names, frames, scale, time-outs (plant.py)
 
 Unknown keys, wrong types and out-of-range values raise `ScenarioError`, whose message
 starts with the dotted name of the offending field. `--set path=value` overrides are applied
@@ -48,12 +49,13 @@ from protocol.scenario.model import (
     Stall,
     Supervision,
 )
+from protocol.scenario.plant import parse_plant
 from protocol.scenario.robots import ROOT_CONTROLLERS, SECTION_KEYS, robot_config
 
 
 def parse(raw: dict) -> Scenario:
     """Validate raw TOML tables into a Scenario."""
-    check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement", "obstacles"), "")
+    check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement", "obstacles", "plant"), "")
     head = as_table(require(raw, "scenario", "scenario"), "scenario")
     check_keys(head, ("name", "description", "dt", "duration"), "scenario")
     name = as_string(require(head, "name", "scenario.name"), "scenario.name")
@@ -84,7 +86,8 @@ def parse(raw: dict) -> Scenario:
     ids = {r.id for r in robots}
     scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph,
                         faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})),
-                        placement=parse_placement(raw.get("placement", {}), ids), obstacles=_obstacles(raw.get("obstacles", [])))
+                        placement=parse_placement(raw.get("placement", {}), ids), obstacles=_obstacles(raw.get("obstacles", [])),
+                        plant=parse_plant(raw.get("plant", {}), [r.id for r in robots]))
     for r in robots:
         if r.leader is not None and r.mpc is not None:
             available = scenario.plan_length(r.leader)

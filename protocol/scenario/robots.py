@@ -4,6 +4,7 @@ defaults' limits / mpc / robust / sbc / tracking / safety tables merged key by k
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 from agents.avoidance import AvoidParams
@@ -144,7 +145,7 @@ def _sbc(defaults: dict, robot: dict, where: str) -> SBCParams:
     return SBCParams(**values)
 
 
-def _tracking(defaults: dict, robot: dict, where: str, limits: InputBounds | None) -> TrackingParams:
+def _tracking(defaults: dict, robot: dict, where: str, limits: InputBounds | None, setpoint: SetPoint | None) -> TrackingParams:
     table, names = merged(defaults, robot, "tracking", where)
     field = f"{where}.tracking"
     k = positive(as_number(*lookup(table, names, "k", field)), names.get("k", f"{field}.k"))
@@ -156,6 +157,8 @@ def _tracking(defaults: dict, robot: dict, where: str, limits: InputBounds | Non
         if limits is not None and not (limits.v_min <= interval[0] and interval[1] <= limits.v_max):
             raise ScenarioError(leader_v[1], f"{list(interval)} must lie inside limits.v")
         leader_v = (interval, leader_v[1])
+    if d[0] is None and setpoint is not None and math.hypot(*setpoint.cartesian) == 0.0:
+        raise ScenarioError(d[1], "missing: the slot is on its leader (l^d = 0), so the lever cannot default to l^d")
     return TrackingParams(k=k, d=None if d[0] is None else positive(as_number(*d), d[1]),
                           leader_v=leader_v[0], leader_w=None if leader_w[0] is None else positive(as_number(*leader_w), leader_w[1]))
 
@@ -209,7 +212,7 @@ def robot_config(raw: Any, index: int, defaults: dict, dt: float) -> RobotConfig
     law = terminal if controller == "dual-mode" else controller
     robust = _robust(defaults, table, where) if law == "robust" else None
     sbc = _sbc(defaults, table, where) if law == "sbc" else None
-    tracking = _tracking(defaults, table, where, limits) if law == "tracking" else None
+    tracking = _tracking(defaults, table, where, limits, setpoint) if law == "tracking" else None
     if tracking is not None and controller == "dual-mode":
         field = merged(defaults, table, "tracking", where)[1].get("leader_w", f"{where}.tracking.leader_w")
         mpc = _terminal_set(mpc, tracking, setpoint, dt, field)

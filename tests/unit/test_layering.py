@@ -1,5 +1,6 @@
 """The layering of docs/architecture.md, read from the source: no module imports from a layer drawn
-above its own, and zenoh, rerun and matplotlib are imported only where the design card puts them.
+above its own, and zenoh, rerun, matplotlib and ROS 2 (rclpy, its messages) are imported only where
+the design card puts them.
 Every import counts, also one inside a function (a lazy import is still a dependency)."""
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ LAYERS = (
     ("model", ("world", "world.model", "world.buffered")),  # the unicycle (1), written once; compiled CasADi calls
     ("controllers", ("agents",)),  # pure control code and its parameters
     ("contract", ("protocol",)),  # keys, messages, the bus, process lifecycle, the scenario
-    ("pieces", ("agents.factory", "agents.process", "world.process", "world.recording")),  # what a process runs
+    ("pieces", ("agents.factory", "agents.process", "world.process", "world.recording", "world.ros2")),  # what a process runs
     ("launch", ("launch", "bench")),  # the `fleet` command: orchestration, hosts, security, analysis
 )
 
@@ -26,6 +27,7 @@ CONFINED = {
               "bench.profile_fleet"),
     "rerun": ("world.recording.writer",),
     "matplotlib": ("launch.analysis", "bench"),
+    **{ros: ("world.ros2",) for ros in ("rclpy", "geometry_msgs", "nav_msgs", "visualization_msgs", "std_msgs", "builtin_interfaces")},
 }
 
 

@@ -60,7 +60,9 @@ class Recorder:
             return
         family, subject, message = observed
         if family == "clock":
-            if message.phase in ("done", "abort"):
+            if message.phase == "event":  # at the plant's boundary: a time-out, bad odometry
+                self.recording.event(f"step {message.k}: {message.detail}", level="WARN", t=message.k * self.scenario.dt)
+            elif message.phase in ("done", "abort"):
                 self.finished = message.phase
                 self.recording.event(f"{message.phase} at step {message.k} {message.detail}".strip(),
                                      level="INFO" if message.phase == "done" else "ERROR", t=message.k * self.scenario.dt)

@@ -1,0 +1,245 @@
+"""Ros2Plant: the world's plant for ROS 2 robots ([plant] kind = "ros2").
+
+Each robot's odometry (nav_msgs/Odometry on <namespace>/odom) passes the gate of
+world/ros2/odometry.py into the fleet's frame; the world publishes every step's Poses from the
+latest accepted odometry (no Pose of a robot whose odometry is stale). Each robot's decision
+is sent as its velocity command (geometry_msgs/Twist or TwistStamped on <namespace>/cmd_vel)
+the moment the world receives it; at each step's end the robots whose command did not come
+get their held command, or zero once their agent has been silent for plant.cmd_timeout (the
+world decides: world/process.py), or zero when lost or stale. close() (the world ends, fails or
+is stopped) commands every robot zero, three times, before the middleware goes down. A bridge
+killed outright sends nothing: the robot's own command time-out must stop it (a base
+controller's, e.g. diff_drive_controller's cmd_vel_timeout; `fleet ros2-sim` has one).
+
+RViz: each robot's plan (its decision's u_hat(.; k+1) rolled out from its predicted next pose)
+as a Path on <fleet>/plan/robot<id>, the robots, their slots and safety rings as one
+MarkerArray on <fleet>/markers, and each step's modes and errors as JSON on <fleet>/status,
+all in plant.frame, in metres. Events (time-outs, bad odometry) also go to <fleet>/events.
+
+Why real time only: a ROS 2 robot moves on its own clock, and the world cannot hold it still
+while it waits for the slowest agent (lockstep). A simulator that ran on ROS 2's /clock could be
+stepped, but then nothing of the boundary (latency, stale odometry) would be exercised.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import threading
+import time
+
+import numpy as np
+from geometry_msgs.msg import Twist, TwistStamped
+from nav_msgs.msg import Odometry
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from std_msgs.msg import String
+
+from world.model import rollout_poses
+from world.ros2 import rviz
+from world.ros2.node import Ros
+from world.ros2.odometry import REASONS, Frames, OdomGate
+
+ZERO_REPEATS = 3  # zero commands sent at close, 20 ms apart (a reliable publisher; one could be lost on a best-effort link)
+FIRST_EVENTS = 3  # of each reason and robot, said as an event; the rest are counted
+
+
+class Ros2Plant:
+    realtime_only = True
+    forwards = True  # a decision goes out as a velocity command when it arrives
+
+    def __init__(self, scenario, log):
+        self.scenario, self.log = scenario, log
+        self.plant = plant = scenario.plant
+        self.hold_s = plant.cmd_timeout
+        self.ids = [r.id for r in scenario.robots]
+        self.dt = scenario.dt
+        self._lock = threading.Lock()
+        self._events: collections.deque[str] = collections.deque()
+        self._rejected = {reason: 0 for reason in REASONS}
+        self._said: dict[tuple[str, str], int] = {}
+        self.stale_steps = {rid: 0 for rid in self.ids}
+        self._stale: set[str] = set()
+        self.gates = {}
+        for r in scenario.robots:
+            bounds = r.limits
+            top_speed = max(abs(bounds.v_min), abs(bounds.v_max)) if bounds else max((abs(s.v) for s in r.script), default=1.0)
+            top_turn = max(abs(bounds.w_min), abs(bounds.w_max)) if bounds else max((abs(s.w) for s in r.script), default=1.0)
+            own = plant.robot(r.id)
+            self.gates[r.id] = OdomGate(frame=own.odom_frame, frames=Frames(own.origin, plant.scale), top_speed=top_speed,
+                                        top_turn=top_turn, jump=plant.jump, slack=plant.jump_slack, timeout=plant.odom_timeout)
+        self.poses = np.array([r.pose for r in scenario.robots], dtype=np.float64)  # the last accepted, fleet frame
+        self.decisions: dict[str, object] = {}
+        self._sent = np.zeros(len(self.ids), dtype=bool)  # a command went out during the current step
+        self.latency_ns: list[int] = []  # Zenoh receipt of a decision -> its velocity command published
+        self.commands = 0
+        self.closed = False
+        self._open_ros()
+
+    # ------------------------------------------------------------ ROS 2
+    def _open_ros(self) -> None:
+        plant, names = self.plant, self.plant.names
+        self.ros = Ros()
+        self.node = self.ros.node("fleet_bridge")
+        self.stamped = plant.twist == "TwistStamped"
+        kind = TwistStamped if self.stamped else Twist
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self._cmd_pub, self._plan_pub = [], []
+        for rid in self.ids:
+            namespace = plant.robot(rid).namespace
+            self._cmd_pub.append(self.node.create_publisher(kind, names.cmd_topic(namespace), reliable))
+            self.node.create_subscription(Odometry, names.odom_topic(namespace), self._odometry_callback(rid), qos_profile_sensor_data)
+            self._plan_pub.append(self.node.create_publisher(rviz.Path, names.plan_topic(rid), reliable))
+        self._markers_pub = self.node.create_publisher(rviz.MarkerArray, names.markers_topic, reliable)
+        self._status_pub = self.node.create_publisher(String, names.status_topic, reliable)
+        self._events_pub = self.node.create_publisher(String, names.events_topic, QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        self.ros.spin()
+
+    def _odometry_callback(self, rid: str):
+        gate = self.gates[rid]
+
+        def on_odometry(message: Odometry) -> None:
+            received, wall = time.monotonic(), time.time()
+            p, q = message.pose.pose.position, message.pose.pose.orientation
+            stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
+            with self._lock:
+                reason = gate.offer(frame_id=message.header.frame_id, stamp=stamp, x=p.x, y=p.y, orientation=(q.x, q.y, q.z, q.w),
+                                    received=received, received_wall=wall,
+                                    twist=(message.twist.twist.linear.x, message.twist.twist.angular.z))
+                if reason is not None:
+                    self._reject(rid, reason, message.header.frame_id)
+        return on_odometry
+
+    def _reject(self, rid: str, reason: str, frame_id: str) -> None:
+        """(under the lock) a bad odometry message: counted; the first few per robot and reason said."""
+        self._rejected[reason] += 1
+        said = self._said[(rid, reason)] = self._said.get((rid, reason), 0) + 1
+        if said <= FIRST_EVENTS:
+            detail = {"odom_frame": f" (frame {frame_id!r}, expected {self.gates[rid].frame!r})"}.get(reason, "")
+            self._events.append(f"robot {rid}: odometry rejected, {reason}{detail}" + (" (further ones counted)" if said == FIRST_EVENTS else ""))
+
+    def _twist(self, v: float, w: float):
+        message = TwistStamped() if self.stamped else Twist()
+        twist = message.twist if self.stamped else message
+        if self.stamped:
+            message.header.stamp = self.node.get_clock().now().to_msg()
+            message.header.frame_id = "base_link"
+        twist.linear.x, twist.angular.z = float(v) * self.plant.scale, float(w)
+        return message
+
+    def _send(self, n: int, u) -> None:
+        self._cmd_pub[n].publish(self._twist(u[0], u[1]))
+        self.commands += 1
+
+    # ------------------------------------------------------------ the plant's interface (world/plant.py)
+    def wait_ready(self, timeout: float) -> None:
+        """Until every robot's odometry is in and fresh; meanwhile every robot is commanded zero."""
+        deadline = time.monotonic() + timeout
+        while True:
+            now = time.monotonic()
+            with self._lock:
+                waiting = [rid for rid in self.ids if not self.gates[rid].fresh(now)]
+            if not waiting:
+                break
+            if now > deadline:
+                topics = ", ".join(self.plant.names.odom_topic(self.plant.robot(rid).namespace) for rid in waiting)
+                raise TimeoutError(f"no odometry within {timeout:.0f} s from robots {waiting} ({topics})")
+            for n in range(len(self.ids)):
+                self._send(n, (0.0, 0.0))
+            time.sleep(0.1)
+        self.log.info("odometry of all %d robots is in", len(self.ids))
+
+    def measure(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        now = time.monotonic()
+        fresh = np.zeros(len(self.ids), dtype=bool)
+        with self._lock:
+            for n, rid in enumerate(self.ids):
+                gate = self.gates[rid]
+                if gate.pose is not None:
+                    self.poses[n] = gate.pose
+                fresh[n] = gate.fresh(now)
+        for n, rid in enumerate(self.ids):
+            if not fresh[n]:
+                self.stale_steps[rid] += 1
+                if rid not in self._stale:
+                    self._stale.add(rid)
+                    age = "none yet" if self.gates[rid].received is None else f"the last {now - self.gates[rid].received:.2f} s ago"
+                    self._events.append(f"robot {rid}: odometry stale ({age}): no pose sent, commanded zero")
+            elif rid in self._stale:
+                self._stale.discard(rid)
+                self._events.append(f"robot {rid}: odometry fresh again")
+        self._sent[:] = False
+        return self.poses.copy(), fresh
+
+    def command(self, n: int, u: np.ndarray, received_ns: int) -> None:
+        self._send(n, u)
+        self._sent[n] = True
+        self.latency_ns.append(time.time_ns() - received_ns)
+
+    def apply(self, k: int, inputs: np.ndarray) -> None:
+        """The step's end: robots whose command did not come get what the world decided (held or zero)."""
+        for n in np.flatnonzero(~self._sent):
+            self._send(int(n), inputs[n])
+        self._show(k, inputs)
+
+    def observe(self, k: int, decision) -> None:
+        self.decisions[decision.sender] = decision
+
+    def drain_events(self) -> list[str]:
+        out = []
+        while self._events:
+            out.append(self._events.popleft())
+        return out
+
+    def say(self, detail: str) -> None:
+        self._events_pub.publish(String(data=json.dumps({"event": detail})))
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            counts = {reason: n for reason, n in self._rejected.items() if n}
+        if stale := sum(self.stale_steps.values()):
+            counts["stale_steps"] = stale
+        return counts
+
+    def report(self) -> dict:
+        latency = np.array(self.latency_ns, dtype=np.float64) / 1e6
+        return {"kind": "ros2", "commands": self.commands, "events": self.counts(), "stale_steps": self.stale_steps,
+                "forward_ms": None if not len(latency) else {"median": float(np.median(latency)), "p99": float(np.percentile(latency, 99)),
+                                                             "max": float(latency.max()), "n": int(len(latency))}}
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            for _ in range(ZERO_REPEATS):
+                for n in range(len(self.ids)):
+                    self._send(n, (0.0, 0.0))
+                time.sleep(0.02)
+            self.log.info("every robot commanded zero")
+        finally:
+            self.ros.close()
+
+    # ------------------------------------------------------------ RViz and status
+    def _show(self, k: int, inputs: np.ndarray) -> None:
+        frame, scale, stamp = self.plant.frame, self.plant.scale, self.node.get_clock().now().to_msg()
+        poses = self.poses
+        robots, status = [], {}
+        for n, rid in enumerate(self.ids):
+            robot = self.scenario.robot(rid)
+            decision = self.decisions.get(rid)
+            if decision is not None and decision.k == k:
+                rolled = rollout_poses(poses[n], np.vstack([inputs[n], decision.plan]), self.dt)
+                self._plan_pub[n].publish(rviz.path(frame, stamp, [(x * scale, y * scale, t) for x, y, t in rolled]))
+            slot = None
+            if robot.leader is not None:
+                lx, ly, lt = poses[self.ids.index(robot.leader)]
+                dx, dy = robot.setpoint.cartesian
+                slot = ((lx + math.cos(lt) * dx - math.sin(lt) * dy) * scale, (ly + math.sin(lt) * dx + math.cos(lt) * dy) * scale)
+            x, y, theta = poses[n]
+            robots.append((n, rid, (x * scale, y * scale, theta), robot.safety_radius * scale, slot))
+            status[rid] = {"mode": None if decision is None else decision.mode, "leader": robot.leader,
+                           "errors": None if decision is None else decision.errors, "cmd": [float(inputs[n, 0]) * scale, float(inputs[n, 1])],
+                           "fresh": rid not in self._stale}
+        self._markers_pub.publish(rviz.markers(frame, stamp, robots))
+        self._status_pub.publish(String(data=json.dumps({"k": k, "t": k * self.dt, "robots": status})))
