@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-hosts demo-ros2 test test-quick bench-solver bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
+.PHONY: demo demo-hosts demo-ros2 test test-quick bench-solver bench-ros2 bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -89,6 +89,10 @@ bench-fleet: $(STAMP)
 
 bench-fleet-quick: $(STAMP)
 	$(PY) -m bench.bench_fleet --quick
+
+# the ROS 2 bridge: forwarding and delivery latency, CPU per robot-step against the simulated world, 20 robots at 10 Hz
+bench-ros2: $(ROS2_STAMP)
+	$(PY) -m bench.bench_ros2 $(ARGS)
 
 # 20 robots with collision avoidance on (sensing range 45: each robot has 2-4 neighbours in range)
 bench-fleet-avoid: $(STAMP)

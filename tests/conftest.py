@@ -1,6 +1,6 @@
 """The suite's rooms (docs/testing.md): tests/unit starts no process; tests/fleet starts processes
 on this machine (the fleet, routers, the command line, worker pools); tests/hosts runs fleets over
-simulated hosts in network namespaces. Each test gets its room's marker here, by directory, so
+simulated hosts in network namespaces; tests/ros2 drives ROS 2 nodes through the bridge. Each test gets its room's marker here, by directory, so
 `pytest -m "not fleet"` (make test-quick) is exactly the unit room."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-ROOMS = {"unit": (), "fleet": ("fleet",), "hosts": ("fleet", "hosts")}
+ROOMS = {"unit": (), "fleet": ("fleet",), "hosts": ("fleet", "hosts"), "ros2": ("fleet", "ros2")}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -27,6 +27,19 @@ def test_fleet_figures_of_a_directory_that_is_not_a_run_exits_2(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1
 
 
+def test_a_ros2_plant_refuses_what_real_robots_cannot_do_with_one_line(tmp_path):
+    for args, said in [(["run", "turtlebot-chain5", "--mode", "lockstep"], "real time only"),
+                       (["run", "turtlebot-chain5", "--rtf", "2"], "--rtf must be 1"),
+                       (["run", "paper-c-chain5", "--ros2-sim"], "--ros2-sim needs"),
+                       (["ros2-sim", "paper-c-chain5"], 'no [plant] kind = "ros2"'),
+                       (["ros2-sim", "turtlebot-chain5", "--robot", "9"], "--robot '9'")]:
+        result = subprocess.run([*FLEET, *args, "--run-dir", str(tmp_path / "x")] if args[0] == "run" else [*FLEET, *args],
+                                capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2 and said in result.stderr, (args, result.stderr)
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not (tmp_path / "x").exists()  # nothing started
+
+
 def test_shipped_scenarios_are_listed_and_found_by_name():
     listed = subprocess.run([*FLEET, "list"], capture_output=True, text=True, timeout=60)
     assert listed.returncode == 0
