@@ -43,7 +43,7 @@ def turtlebot_chain(n: int, duration: float, *, ros2: bool) -> dict:
     robots = [leader]
     for j in range(2, n + 1):
         offset = rng.uniform([-0.15, -0.1, -0.1], [-0.05, 0.1, 0.1])
-        robots.append({**template, "id": str(j), "leader": str(j - 1), "pose": [-0.5 * (j - 1) + offset[0], offset[1], offset[2]]})
+        robots.append({**template, "id": str(j), "leader": str(j - 1), "pose": [float(-0.5 * (j - 1) + offset[0]), float(offset[1]), float(offset[2])]})
     raw["robots"] = robots
     if ros2:
         raw["plant"]["twist"] = "TwistStamped"

@@ -26,7 +26,6 @@ from __future__ import annotations
 import collections
 import json
 import math
-import threading
 import time
 
 import numpy as np
@@ -37,11 +36,16 @@ from std_msgs.msg import String
 
 from world.model import rollout_poses
 from world.ros2 import rviz
-from world.ros2.node import Ros
+from world.ros2.node import Ros, take_all
 from world.ros2.odometry import REASONS, Frames, OdomGate
 
+ODOM_DEPTH = 50  # odometry messages kept per robot between two reads (one step): 500 Hz at dt = 0.1
 ZERO_REPEATS = 3  # zero commands sent at close, 20 ms apart (a reliable publisher; one could be lost on a best-effort link)
 FIRST_EVENTS = 3  # of each reason and robot, said as an event; the rest are counted
+
+
+def _unused(message) -> None:
+    """The subscriptions are read by polling (world/ros2/node.py: take_all), never by callback."""
 
 
 class Ros2Plant:
@@ -54,7 +58,6 @@ class Ros2Plant:
         self.hold_s = plant.cmd_timeout
         self.ids = [r.id for r in scenario.robots]
         self.dt = scenario.dt
-        self._lock = threading.Lock()
         self._events: collections.deque[str] = collections.deque()
         self._rejected = {reason: 0 for reason in REASONS}
         self._said: dict[tuple[str, str], int] = {}
@@ -84,34 +87,34 @@ class Ros2Plant:
         self.stamped = plant.twist == "TwistStamped"
         kind = TwistStamped if self.stamped else Twist
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self._cmd_pub, self._plan_pub = [], []
+        self._cmd_pub, self._plan_pub, self._odom_sub = [], [], []
+        odometry = QoSProfile(depth=ODOM_DEPTH, reliability=qos_profile_sensor_data.reliability)  # best effort: takes either
         for rid in self.ids:
             namespace = plant.robot(rid).namespace
             self._cmd_pub.append(self.node.create_publisher(kind, names.cmd_topic(namespace), reliable))
-            self.node.create_subscription(Odometry, names.odom_topic(namespace), self._odometry_callback(rid), qos_profile_sensor_data)
+            self._odom_sub.append(self.node.create_subscription(Odometry, names.odom_topic(namespace), _unused, odometry))
             self._plan_pub.append(self.node.create_publisher(rviz.Path, names.plan_topic(rid), reliable))
         self._markers_pub = self.node.create_publisher(rviz.MarkerArray, names.markers_topic, reliable)
         self._status_pub = self.node.create_publisher(String, names.status_topic, reliable)
         self._events_pub = self.node.create_publisher(String, names.events_topic, QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-        self.ros.spin()
 
-    def _odometry_callback(self, rid: str):
-        gate = self.gates[rid]
-
-        def on_odometry(message: Odometry) -> None:
-            received, wall = time.monotonic(), time.time()
-            p, q = message.pose.pose.position, message.pose.pose.orientation
-            stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
-            with self._lock:
+    def _read_odometry(self) -> None:
+        """Every odometry message that came in since the last call, through each robot's gate, in order."""
+        mono_minus_wall = time.monotonic() - time.time()
+        for rid, subscription in zip(self.ids, self._odom_sub):
+            gate = self.gates[rid]
+            for message, received_ns in take_all(subscription):
+                wall = received_ns * 1e-9
+                p, q = message.pose.pose.position, message.pose.pose.orientation
+                stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
                 reason = gate.offer(frame_id=message.header.frame_id, stamp=stamp, x=p.x, y=p.y, orientation=(q.x, q.y, q.z, q.w),
-                                    received=received, received_wall=wall,
+                                    received=wall + mono_minus_wall, received_wall=wall,
                                     twist=(message.twist.twist.linear.x, message.twist.twist.angular.z))
                 if reason is not None:
                     self._reject(rid, reason, message.header.frame_id)
-        return on_odometry
 
     def _reject(self, rid: str, reason: str, frame_id: str) -> None:
-        """(under the lock) a bad odometry message: counted; the first few per robot and reason said."""
+        """A bad odometry message: counted; the first few per robot and reason said."""
         self._rejected[reason] += 1
         said = self._said[(rid, reason)] = self._said.get((rid, reason), 0) + 1
         if said <= FIRST_EVENTS:
@@ -136,9 +139,9 @@ class Ros2Plant:
         """Until every robot's odometry is in and fresh; meanwhile every robot is commanded zero."""
         deadline = time.monotonic() + timeout
         while True:
+            self._read_odometry()
             now = time.monotonic()
-            with self._lock:
-                waiting = [rid for rid in self.ids if not self.gates[rid].fresh(now)]
+            waiting = [rid for rid in self.ids if not self.gates[rid].fresh(now)]
             if not waiting:
                 break
             if now > deadline:
@@ -150,14 +153,14 @@ class Ros2Plant:
         self.log.info("odometry of all %d robots is in", len(self.ids))
 
     def measure(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        self._read_odometry()
         now = time.monotonic()
         fresh = np.zeros(len(self.ids), dtype=bool)
-        with self._lock:
-            for n, rid in enumerate(self.ids):
-                gate = self.gates[rid]
-                if gate.pose is not None:
-                    self.poses[n] = gate.pose
-                fresh[n] = gate.fresh(now)
+        for n, rid in enumerate(self.ids):
+            gate = self.gates[rid]
+            if gate.pose is not None:
+                self.poses[n] = gate.pose
+            fresh[n] = gate.fresh(now)
         for n, rid in enumerate(self.ids):
             if not fresh[n]:
                 self.stale_steps[rid] += 1
@@ -195,8 +198,7 @@ class Ros2Plant:
         self._events_pub.publish(String(data=json.dumps({"event": detail})))
 
     def counts(self) -> dict[str, int]:
-        with self._lock:
-            counts = {reason: n for reason, n in self._rejected.items() if n}
+        counts = {reason: n for reason, n in self._rejected.items() if n}
         if stale := sum(self.stale_steps.values()):
             counts["stale_steps"] = stale
         return counts

@@ -1,11 +1,9 @@
 """The formation as RViz draws it, in the fleet's fixed frame (metres): each robot's predicted
 plan as a nav_msgs/Path, and one visualization_msgs/MarkerArray per step with, per robot, an
-arrow at its pose, its id, its safety ring, and (a follower) its slot: where its set point
+arrow at its pose, its id, its safety ring (a translucent disc of the safety radius), and (a follower) its slot: where its set point
 puts it behind its leader, with a line from the robot to it."""
 
 from __future__ import annotations
-
-import math
 
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path
@@ -13,7 +11,6 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from world.ros2.odometry import quaternion
 
-RING_POINTS = 33
 PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74),
            (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81))
 
@@ -57,10 +54,10 @@ def markers(frame: str, stamp, robots) -> MarkerArray:
         label = _marker(frame, stamp, "ids", n, Marker.TEXT_VIEW_FACING, (1.0, 1.0, 1.0))
         _pose(label.pose, x, y + 1.3 * radius, 0.0)
         label.scale.z, label.text = 0.8 * radius, rid
-        ring = _marker(frame, stamp, "safety", n, Marker.LINE_STRIP, color, 0.6)
-        ring.scale.x = 0.05 * radius
-        ring.points = [Point(x=x + radius * math.cos(a), y=y + radius * math.sin(a), z=0.0)
-                       for a in (2.0 * math.pi * i / (RING_POINTS - 1) for i in range(RING_POINTS))]
+        ring = _marker(frame, stamp, "safety", n, Marker.CYLINDER, color, 0.25)  # a flat disc: one marker, no points
+        _pose(ring.pose, x, y, 0.0)
+        ring.scale.x = ring.scale.y = 2.0 * radius
+        ring.scale.z = 0.01
         array.markers += [arrow, label, ring]
         if slot is not None:
             target = _marker(frame, stamp, "slots", n, Marker.SPHERE, color, 0.5)

@@ -1,8 +1,8 @@
 """`fleet ros2-sim SCENARIO [--robot ID ...]`: simulated ROS 2 robots, for tests and the demo.
 
-One rclpy node per robot, in the robot's namespace of the scenario's [plant]: it takes
-geometry_msgs/Twist (or TwistStamped) on cmd_vel, integrates the unicycle (1) at [plant.sim]
-rate, exactly (an arc per step), and publishes nav_msgs/Odometry on odom in the robot's
+One rclpy node per robot, in the robot's namespace of the scenario's [plant] (all of them in
+one process, moved by one loop): it takes geometry_msgs/Twist (or TwistStamped) on cmd_vel,
+integrates the unicycle (1) at [plant.sim] rate, exactly (an arc per step), and publishes nav_msgs/Odometry on odom in the robot's
 odometry frame (metres), with what a real robot adds, from [plant.sim]:
   lag          a first-order actuator: the body's (v, w) approaches the command with this time constant
   latency      odometry published this many seconds after it was measured (its stamp: when measured)
@@ -22,7 +22,7 @@ from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from world.ros2.node import Ros
+from world.ros2.node import Ros, take_all
 from world.ros2.odometry import Frames, quaternion
 
 
@@ -42,20 +42,18 @@ class SimulatedRobot:
         self.node = ros.node(f"sim_robot{robot_id}", own.namespace)
         kind = TwistStamped if plant.twist == "TwistStamped" else Twist
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.node.create_subscription(kind, plant.names.cmd_vel, self._on_cmd, reliable)
+        self.cmd_sub = self.node.create_subscription(kind, plant.names.cmd_vel, lambda message: None, reliable)
         self.publisher = self.node.create_publisher(Odometry, plant.names.odom, reliable)
         self.last = time.monotonic()
-        self.node.create_timer(1.0 / sim.rate, self._tick)
 
-    def _on_cmd(self, message) -> None:
-        twist = message.twist if isinstance(message, TwistStamped) else message
-        v, w = twist.linear.x, twist.angular.z
-        if math.isfinite(v) and math.isfinite(w):
-            self.command, self.commanded_at = (v, w), time.monotonic()
-            self.commands += 1
-
-    def _tick(self) -> None:
-        now = time.monotonic()
+    def tick(self, now: float) -> None:
+        """Read the commands that came in, move, publish what is due (every 1 / rate s)."""
+        for message, _ in take_all(self.cmd_sub):
+            twist = message.twist if isinstance(message, TwistStamped) else message
+            v, w = twist.linear.x, twist.angular.z
+            if math.isfinite(v) and math.isfinite(w):
+                self.command, self.commanded_at = (v, w), now
+                self.commands += 1
         dt, self.last = now - self.last, now
         target = self.command if now - self.commanded_at <= self.sim.cmd_timeout else (0.0, 0.0)
         gain = 1.0 if self.sim.lag == 0.0 else 1.0 - math.exp(-dt / self.sim.lag)
@@ -87,11 +85,16 @@ def run_sim(scenario, robot_ids: list[str], log) -> None:
     """Serve the robots until stopped (SIGINT / SIGTERM raise Stop: protocol/lifecycle.py) or the parent dies."""
     ros = Ros()
     robots = [SimulatedRobot(ros, scenario, rid, [r.id for r in scenario.robots].index(rid)) for rid in robot_ids]
-    ros.spin()
+    period = 1.0 / scenario.plant.sim.rate
     log.info("simulating robots %s (%s, odometry at %g Hz)", ", ".join(robot_ids), scenario.plant.twist, scenario.plant.sim.rate)
     try:
-        while True:
-            time.sleep(0.5)
+        next_tick = time.monotonic()
+        while True:  # one loop for every robot: no executor (world/ros2/node.py says why)
+            now = time.monotonic()
+            for robot in robots:
+                robot.tick(now)
+            next_tick = max(next_tick + period, now)
+            time.sleep(max(0.0, next_tick - time.monotonic()))
     finally:
         log.info("commands received: %s", {r.node.get_name(): r.commands for r in robots})
         ros.close()
