@@ -35,6 +35,7 @@ class BusRecord:
         self.latency_ms: dict[str, list[float]] = {rid: [] for rid in self.ids}  # the world's, per command
         self.clock = None  # last clock message (start, done or abort)
         self.events: list[tuple[int, str]] = []  # (step, what): the world's events at the plant's boundary
+        self.plant_counts: dict[str, int] = {}
         self.progress = 0  # the latest step whose pose was seen
         self.progress_at: float | None = None  # and when
         self.started_at = self.finished_at = None
@@ -60,6 +61,8 @@ class BusRecord:
             return
         family, subject, message = observed
         K = self.scenario.steps
+        if family == "clock":
+            self.plant_counts = dict(message.plant)  # the newest: an event's, if the run is stopped before "done"
         if family == "clock" and message.phase == "event":
             self.events.append((message.k, message.detail))
         elif family == "clock":

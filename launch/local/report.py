@@ -33,7 +33,7 @@ def fleet_summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: Watch
     summary["restarts"] = dict(watch.restarts)
     summary["rejected_messages"] = {**bus.rejected_by_robot, "world": dict(bus.clock.rejected), "launcher": bus.rejections.nonzero()}
     if scenario.plant.ros2:  # the boundary to the robots: rejected odometry, time-outs, what was said
-        summary["plant"] = {"kind": scenario.plant.kind, "events": dict(bus.clock.plant),
+        summary["plant"] = {"kind": scenario.plant.kind, "events": dict(bus.plant_counts),
                             "event_log": [{"step": k, "what": what} for k, what in bus.events[:200]]}
     summary["processes"] = supervisor.resources()
     for rid, marks in bus.cpu_s.items():

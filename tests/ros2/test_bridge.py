@@ -149,3 +149,43 @@ def test_time_out_loss_and_bad_odometry_stop_robots_and_never_reach_an_agent(tmp
     poses = trace["poses"][:, 2]  # robot 3
     assert np.all(np.isfinite(poses))
     assert np.max(np.hypot(*np.diff(poses[:, :2], axis=0).T)) <= 0.22 * 0.1 * 2.0
+
+
+def test_stale_odometry_and_a_stopped_bridge_leave_robots_at_zero(tmp_path, observer):
+    """The robots as a user's are: their own processes, started before the fleet (two of them);
+    robot 5's is frozen for 1.5 s (its odometry goes stale), then the fleet is stopped with Ctrl-C."""
+    import signal
+    import subprocess
+
+    from tests.support import FLEET
+
+    path = str(scenario_path("turtlebot-chain5"))
+    robots = [subprocess.Popen([*FLEET, "ros2-sim", path, *(a for r in ROBOTS[:4] for a in ("--robot", r))]),
+              subprocess.Popen([*FLEET, "ros2-sim", path, "--robot", "5"])]
+    try:
+        with FleetUnderTest(tmp_path, "turtlebot-chain5", "--set", "scenario.duration=30.0") as fleet:
+            _wait_status(observer, 30, fleet)
+            robots[1].send_signal(signal.SIGSTOP)
+            frozen = time.monotonic()
+            time.sleep(1.5)
+            zero_5 = [json.loads(m.data)["robots"]["5"] for m in observer.between("/fleet/status", frozen + 0.8, frozen + 1.5)]
+            robots[1].send_signal(signal.SIGCONT)
+            _wait_status(observer, int(json.loads(observer.last("/fleet/status").data)["k"]) + 20, fleet)
+            fleet.launcher.send_signal(signal.SIGINT)
+            rc, err = fleet.finish(timeout=30.0)
+            summary = fleet.summary
+        time.sleep(0.3)
+    finally:
+        for robot in robots:
+            robot.send_signal(signal.SIGCONT)
+            robot.terminate()
+            robot.wait(timeout=10)
+    assert rc == 130, err[-2000:]
+    # stale: no pose of robot 5 went out (so its agent could not decide), and it was commanded zero
+    assert zero_5 and all(s["fresh"] is False and s["cmd"] == [0.0, 0.0] for s in zero_5), zero_5
+    log = [e["what"] for e in summary["plant"]["event_log"]]
+    assert any("robot 5: odometry stale" in e for e in log) and any("robot 5: odometry fresh again" in e for e in log), log
+    assert summary["plant"]["events"].get("stale_steps", 0) >= 5
+    for rid in ROBOTS:  # Ctrl-C: the bridge's last word to every robot is zero
+        last = observer.last(f"/robot{rid}/cmd_vel")
+        assert last.linear.x == 0.0 and last.angular.z == 0.0, rid
