@@ -52,36 +52,13 @@ def turtlebot_chain(n: int, duration: float, *, ros2: bool) -> dict:
     return raw
 
 
-class Delivery:
-    """An rclpy subscriber of every robot's cmd_vel (TwistStamped): stamp -> receipt, ms."""
-
-    def __init__(self, robots: list[str]):
-        from geometry_msgs.msg import TwistStamped
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-        from world.ros2.node import Ros
-
-        self.ros = Ros()
-        node = self.ros.node("bench_delivery")
-        self.ms: list[float] = []
-        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        for rid in robots:
-            node.create_subscription(TwistStamped, f"/robot{rid}/cmd_vel", self._on, qos)
-        self.ros.spin()
-
-    def _on(self, message) -> None:
-        stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
-        self.ms.append((time.time() - stamp) * 1e3)
-
-    def close(self) -> None:
-        self.ros.close()
-
-
 def run(n: int, duration: float, *, ros2: bool, work: Path) -> dict:
     path = work / f"chain{n}-{'ros2' if ros2 else 'sim'}.toml"
     path.write_text(dumps(turtlebot_chain(n, duration, ros2=ros2)))
     run_dir = work / path.stem
-    delivery = Delivery([str(j) for j in range(1, n + 1)]) if ros2 else None
+    from world.ros2.probe import CommandProbe
+
+    delivery = CommandProbe([f"/robot{j}/cmd_vel" for j in range(1, n + 1)]) if ros2 else None
     command = [sys.executable, "-m", "launch.cli", "run", str(path), "--mode", "realtime", "--run-dir", str(run_dir), "--quiet",
                *(["--ros2-sim"] if ros2 else [])]
     started = time.monotonic()
