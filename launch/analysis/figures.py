@@ -84,10 +84,11 @@ def _trajectories(plt, *, scenario, ids, poses, inputs, t, colours):
     K, dt = inputs.shape[0], scenario.dt
     figure, ax = plt.subplots(figsize=(9, 6))
     extent = float(np.ptp(poses[:, :, :2].reshape(-1, 2), axis=0).max())
+    smallest = 2.0 / 3.0 * float(np.median([r.safety_radius for r in scenario.robots]))  # 2 in the paper's units
     for n, rid in enumerate(ids):
         ax.plot(poses[:, n, 0], poses[:, n, 1], color=colours[n], linewidth=1.0, label=f"robot {rid}")
         for k in np.linspace(0, K, INSTANTS).astype(int):
-            _outline(ax, poses[k, n], colours[n], max(OUTLINE * extent, 2.0))
+            _outline(ax, poses[k, n], colours[n], max(OUTLINE * extent, smallest))
     ax.set_aspect("equal")
     ax.set_xlabel("x")
     ax.set_ylabel("y")

@@ -16,7 +16,7 @@ from nav_msgs.msg import Odometry
 
 from protocol.keys import Keys
 from protocol.scenario import load
-from tests.fleet.support import FleetUnderTest, session_as
+from tests.fleet.support import FleetUnderTest, read_events, session_as
 from tests.ros2.support import Observer, fleet_topics
 from tests.support import scenario_path
 from world.ros2.odometry import quaternion
@@ -141,6 +141,8 @@ def test_time_out_loss_and_bad_odometry_stop_robots_and_never_reach_an_agent(tmp
     assert any("robot 4: no command" in e for e in log) and any("robot 4 commands again" in e for e in log), log
     said = [json.loads(m.data)["event"] for _, m in observer.seen["/fleet/events"]]
     assert any("robot 4: no command" in e for e in said), said
+    recorded = read_events(tmp_path / "run.rrd")  # and in the recording
+    assert any("robot 4: no command" in e for e in recorded) and any("odometry rejected" in e for e in recorded), recorded
     # the loss: zero at the next step, well within the time-out
     assert stopped_5 is not None and stopped_5 <= 0.5 + 0.1 + 0.5, stopped_5
     assert summary["lost_robots"].get("5") is not None

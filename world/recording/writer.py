@@ -38,6 +38,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from protocol.scenario import Scenario
+from protocol.scenario.model import SAFETY_RADIUS
 from world.model import fleet_rollout
 from world.recording.palette import robot_colours
 
@@ -136,6 +137,9 @@ class Recording:
         self.horizon = max(scenario.plan_length(rid) for rid in self.ids) + 1  # cmd, then the plan
         self.rings = np.repeat([[r.safety_radius] for r in robots], 2, axis=1)  # (N, 2): each robot's safety circle
         self._radius = np.array([r.safety_radius for r in robots])
+        # line widths and dot sizes in scene units, tuned for the default safety radius (3: the
+        # paper's units); a scenario in metres (ROS 2 robots, radius 0.15) gets them in proportion
+        self.unit = float(np.median(self._radius)) / SAFETY_RADIUS
         self._obstacles = np.array([(*o.center, o.radius) for o in scenario.obstacles]).reshape(-1, 3)
         self._avoid = ["clear"] * len(self.ids)
         self._modes: list = [None] * len(self.ids)
@@ -166,22 +170,22 @@ class Recording:
             else:
                 rr.log(entity, rr.SeriesLines(names=[f"robot {r}" for r in self.ids], colors=self.colours), static=True)
         for group in ("map", "frame"):
-            rr.log(f"{group}/robots", rr.Arrows2D.from_fields(labels=list(self.ids), colors=self.colours, radii=0.4,
+            rr.log(f"{group}/robots", rr.Arrows2D.from_fields(labels=list(self.ids), colors=self.colours, radii=0.4 * self.unit,
                                                               show_labels=True), static=True)
-            rr.log(f"{group}/bodies", rr.Ellipses2D.from_fields(line_radii=0.35), static=True)
-            rr.log(f"{group}/predicted", rr.LineStrips2D.from_fields(colors=self.colours, radii=0.2), static=True)
-            rr.log(f"{group}/slots", rr.Points2D.from_fields(colors=follower_colours, radii=0.9), static=True)
-        rr.log("map/trail", rr.Points2D.from_fields(colors=self.colours, radii=0.4), static=True)
+            rr.log(f"{group}/bodies", rr.Ellipses2D.from_fields(line_radii=0.35 * self.unit), static=True)
+            rr.log(f"{group}/predicted", rr.LineStrips2D.from_fields(colors=self.colours, radii=0.2 * self.unit), static=True)
+            rr.log(f"{group}/slots", rr.Points2D.from_fields(colors=follower_colours, radii=0.9 * self.unit), static=True)
+        rr.log("map/trail", rr.Points2D.from_fields(colors=self.colours, radii=0.4 * self.unit), static=True)
         obstacles = self.scenario.obstacles
         if obstacles:
             rr.log("map/obstacles", rr.Ellipses2D(centers=[o.center for o in obstacles], half_sizes=[(o.radius, o.radius) for o in obstacles],
-                                                  colors=[(90, 90, 90)] * len(obstacles), line_radii=0.5,
+                                                  colors=[(90, 90, 90)] * len(obstacles), line_radii=0.5 * self.unit,
                                                   labels=[f"obstacle {m}" for m in range(len(obstacles))]), static=True)
-        rr.log("map/edges", rr.LineStrips2D.from_fields(colors=[(90, 90, 90)], radii=0.15), static=True)
+        rr.log("map/edges", rr.LineStrips2D.from_fields(colors=[(90, 90, 90)], radii=0.15 * self.unit), static=True)
         routes = [(n, [r.pose[:2], *r.route.waypoints]) for n, r in enumerate(self.scenario.robots) if r.route is not None]
         if routes:  # a waypoint root's path, thin, in its colour
             rr.log("map/routes", rr.LineStrips2D([points for _, points in routes], colors=[self.colours[n] for n, _ in routes],
-                                                 radii=0.2, labels=[f"route of {self.ids[n]}" for n, _ in routes]), static=True)
+                                                 radii=0.2 * self.unit, labels=[f"route of {self.ids[n]}" for n, _ in routes]), static=True)
 
     def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """An event at sim time t (default: the newest step added), written with the next batch."""
