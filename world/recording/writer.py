@@ -89,6 +89,7 @@ def blueprint(scenario: Scenario) -> rrb.Blueprint:
     # the world view frames the start, the obstacles and the waypoint roots' routes
     scene = [starts, slots] + [np.array(o.center) + o.radius * np.array([[-1, -1], [1, 1]]) for o in scenario.obstacles]
     scene += [np.array(r.route.waypoints) for r in scenario.robots if r.route is not None]
+    unit = float(np.median([r.safety_radius for r in scenario.robots])) / SAFETY_RADIUS  # the margins below: the paper's units
     # one legend (the first plot's): every plot and the map share the robots' colours
     shown = PLOTS + ((AVOID_PLOT,) if any(r.avoid for r in scenario.robots) else ())
     legends = [rrb.PlotLegend("RightTop", visible=n == 0 and len(scenario.robots) <= LEGEND_MAX) for n in range(len(shown))]
@@ -99,9 +100,9 @@ def blueprint(scenario: Scenario) -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.Horizontal(
                     rrb.Spatial2DView(origin="/frame", name="formation in the root's frame",
-                                      visual_bounds=_bounds(slots - root, 25.0)),
+                                      visual_bounds=_bounds(slots - root, 25.0 * unit)),
                     rrb.Spatial2DView(origin="/map", name="world", overrides={"map/trail": trail},
-                                      visual_bounds=_bounds(np.vstack(scene), 40.0)),
+                                      visual_bounds=_bounds(np.vstack(scene), 40.0 * unit)),
                 ),
                 rrb.TextLogView(origin="/events", name="events"), row_shares=[3, 1]),
             rrb.Grid(*plots, grid_columns=3),
