@@ -40,6 +40,7 @@ class AvoidParams:
     obstacles: int = 4  # obstacle slots of the problem
     penalty: float = 1e5  # rho of the exact L1 penalty on the one slack of all distance constraints
     margin: float = 1.0  # added to the sum of the safety radii
+    accept_short_range: bool = False  # run even where `range` is shorter than needed_range says (the risk taken knowingly)
 
 
 @dataclass(frozen=True)
@@ -144,3 +145,57 @@ def gaps(Q_j, params: AvoidParams, horizon: int, slots, roll):
 
 def _distance(d):
     return ca.sqrt(d[0] ** 2 + d[1] ** 2 + 1e-9)
+
+
+# ---------------------------------------------------------------- the sensing range a robot needs
+@dataclass(frozen=True)
+class Escape:
+    """How far ahead robot j must sense another to get out of its way (`needed_range`)."""
+
+    range: float  # the sensing range needed
+    speed: float  # j's speed at which that is the most (the worst case over j's speeds)
+    manoeuvre: str  # "turn" (at U's largest |w|, at the best speed within U) or "stop"
+    time: float  # the manoeuvre's duration
+
+
+REACTION_STEPS = 2  # a robot entering range just after a sample is seen one step late, and acted on one step after
+
+
+def needed_range(*, v_min: float, v_max: float, w_max: float, dt: float, clearance: float, other_speed: float,
+                 dv: float | None = None, dw: float | None = None) -> Escape:
+    """The sensing range robot j needs to clear another robot coming straight at it at
+    `other_speed` that does nothing to avoid j (or a static obstacle: other_speed 0), by a
+    lateral distance `clearance` (the sum of the safety radii and the margin): over every speed j
+    may be travelling at when it senses the other, the shortest of its escapes, each simulated on
+    the model's arcs at dt: turning at |w| = w_max (w ramped up at dw per step when rate-limited)
+    at the best speed within U it can reach (at dv per step), or, against a static obstacle,
+    stopping where U allows (v_min <= 0). Plus REACTION_STEPS steps of closing at both speeds."""
+    speeds = np.linspace(max(v_min, 0.0), v_max, 11)
+    worst = None
+    for v_now in speeds:
+        best = None
+        for v_turn in speeds:
+            t, x, y, theta, v, w = 0.0, 0.0, 0.0, 0.0, float(v_now), 0.0
+            while abs(y) < clearance and abs(theta) < math.pi and t < 120.0:
+                v = v_turn if dv is None else v + max(-dv, min(dv, v_turn - v))
+                w = w_max if dw is None else min(w_max, w + dw)
+                half = w * dt / 2.0
+                chord = v * dt * (math.sin(half) / half if half else 1.0)
+                x, y, theta, t = x + chord * math.cos(theta + half), y + chord * math.sin(theta + half), theta + 2 * half, t + dt
+            if abs(y) >= clearance:
+                reach = x + other_speed * t
+                if best is None or reach < best[0]:
+                    best = (reach, "turn", t)
+        if other_speed == 0.0 and v_min <= 0.0:  # stopping short of an obstacle
+            t, x, v = 0.0, 0.0, float(v_now)
+            while v > 0.0:
+                v = 0.0 if dv is None else max(0.0, v - dv)
+                x, t = x + v * dt, t + dt
+            if best is None or x + clearance < best[0]:
+                best = (x + clearance, "stop", t)
+        if best is None:
+            return Escape(range=math.inf, speed=float(v_now), manoeuvre="none", time=math.inf)
+        total = best[0] + REACTION_STEPS * (v_now + other_speed) * dt
+        if worst is None or total > worst.range:
+            worst = Escape(range=float(total), speed=float(v_now), manoeuvre=best[1], time=float(best[2]))
+    return worst

@@ -179,7 +179,7 @@ def main(argv=None) -> int:
                 path = Path(tmp) / f"chain{n}-{mode}.toml"
                 raw = chain_scenario(n, duration)
                 if args.avoid:
-                    raw["defaults"]["safety"] = {"radius": 3.0, "avoid": True, "range": args.avoid}
+                    raw["defaults"]["safety"] = {"radius": 3.0, "avoid": True, "range": args.avoid, "accept_short_range": True}
                 path.write_text(dumps(raw))
                 scenario = parse(tomllib.loads(path.read_text()))
                 reference = run_reference(scenario)

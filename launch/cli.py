@@ -14,6 +14,7 @@
     fleet ros2-sim SCENARIO [--robot ID ...]     simulated ROS 2 robots for a scenario's [plant] kind = "ros2"
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
     fleet montecarlo SCENARIO [--trials M] [--seed S] [--offset R] [--heading A] [--workers W] [--out DIR]
+    fleet encounters SCENARIO [--trials M] [--seed S] [--angles A B] [--offset D] [--workers W] [--out DIR]
 
 Exit codes: 0 success; 2 bad scenario or arguments (one line naming the field, nothing
 started); 1 a run or process failed; 130 / 143 stopped by SIGINT / SIGTERM.
@@ -137,6 +138,15 @@ def _analysis_parsers(sub) -> None:
     mc.add_argument("--heading", type=float, default=0.6, help="and with a heading offset uniform in [-heading, heading] (rad)")
     mc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     mc.add_argument("--out", type=Path, help="output directory (default runs/montecarlo-<scenario>-seed<S>/)")
+    enc = sub.add_parser("encounters", help="two formations meeting at random angles, in-process: smallest distances, re-forming")
+    _scenario_args(enc)
+    enc.add_argument("--trials", type=int, default=200)
+    enc.add_argument("--seed", type=int, default=1)
+    enc.add_argument("--angles", type=float, nargs=2, default=[0.0, 180.0], metavar=("LO", "HI"),
+                     help="degrees between the two courses (180: head-on)")
+    enc.add_argument("--offset", type=float, default=10.0, help="lateral offsets of the second formation in [-offset, offset]")
+    enc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
+    enc.add_argument("--out", type=Path, help="output directory (default runs/encounters-<scenario>-seed<S>/)")
     compare = sub.add_parser("compare", help="are two runs' commands and final poses identical?")
     compare.add_argument("summaries", type=Path, nargs=2)
 
@@ -151,10 +161,16 @@ def cmd_check(args) -> int:
             print(f"  robot {robot.id}: {_terminal_set_line(robot, scenario.dt)}, terminal law {robot.terminal}, "
                   f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H) (H = {m.horizon})")
         if (a := robot.avoid) is not None:
+            from protocol.scenario.ranges import describe, escapes, top_speed
+
             ahead = scenario.gives_way_to(robot.id)
+            against, obstacle, fastest = escapes(scenario, robot)
+            needs = f"needs {against.range:.1f} against a robot at {top_speed(scenario.robot(fastest)):g} coming straight at it ({describe(against)})"
+            if obstacle is not None:
+                needs += f", {obstacle.range:.1f} against an obstacle ({describe(obstacle)})"
             print(f"  robot {robot.id}: avoids robots and obstacles within {a.range:g} (safety radius "
-                  f"{robot.safety_radius:g}, margin {a.margin:g}); gives way to (avoids the predicted paths of) "
-                  f"{', '.join(ahead) or 'nobody'}, avoids the others as they stand")
+                  f"{robot.safety_radius:g}, margin {a.margin:g}; {needs}{'; short range accepted' if a.accept_short_range else ''}); "
+                  f"gives way to (avoids the predicted paths of) {', '.join(ahead) or 'nobody'}, avoids the others as they stand")
     return 0
 
 
@@ -366,8 +382,43 @@ def cmd_montecarlo(args) -> int:
     return 0
 
 
+def cmd_encounters(args) -> int:
+    import os
+
+    from launch.analysis.encounters import EncounterDraw, encounter_picture, encounter_table, run_encounters
+    from protocol.scenario import load_raw, parse
+
+    if not args.trials > 0 or args.offset < 0 or args.workers < 0 or not 0 <= args.angles[0] <= args.angles[1] <= 180:
+        return _usage("fleet encounters: --trials > 0, --offset >= 0, --workers >= 0 and 0 <= --angles LO <= HI <= 180")
+    raw = load_raw(args.scenario, args.overrides)
+    scenario = parse(raw)
+    if sum(r.controller == "waypoints" for r in scenario.robots) != 2:
+        return _usage(f"fleet encounters: {args.scenario} needs two waypoint roots (crossing-formations' kind)")
+    workers = args.workers or os.cpu_count() or 1
+    out = args.out or Path("runs") / f"encounters-{scenario.name}-seed{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    draw = EncounterDraw(angles=tuple(args.angles), offset=args.offset)
+    print(f"{scenario.name}: {args.trials} encounters at {args.angles[0]:g}-{args.angles[1]:g} degrees, lateral offsets up to "
+          f"{args.offset:g}, seed {args.seed}, {workers} workers")
+    started = time.perf_counter()
+    results = run_encounters(raw, trials=args.trials, seed=args.seed, draw=draw, workers=workers,
+                             progress=lambda done, total: _progress(done, total, "encounter"))
+    summary = encounter_table(results)
+    print(f"pairs under the safety distance: {summary['unsafe_trials']} of {summary['trials']} trials "
+          f"(besides {summary['unsafe_at_start']} drawn that close at the start); formations not re-formed: "
+          f"{summary['not_reformed']}; smallest distance / safety distance {summary['smallest_ratio']:.3f}"
+          + (f"; unsafe at angles {summary['unsafe_angles']}" if summary["unsafe_angles"] else ""))
+    (out / "encounters.json").write_text(json.dumps({"scenario": scenario.name, "trials": args.trials, "seed": args.seed,
+                                                      "angles": args.angles, "offset": args.offset, "overrides": args.overrides,
+                                                      "summary": summary, "results": results}, indent=1) + "\n")
+    safety = 2 * scenario.robots[0].safety_radius
+    encounter_picture(results, out / "encounters.png", f"{scenario.name}: {args.trials} encounters, seed {args.seed}", safety)
+    print(f"{time.perf_counter() - started:.0f} s; {out / 'encounters.json'}, {out / 'encounters.png'}")
+    return 0
+
+
 COMMANDS = {"check": cmd_check, "run": cmd_run, "keys": cmd_keys, "host": cmd_host, "router": cmd_piece, "world": cmd_piece,
-            "agent": cmd_piece, "record": cmd_piece, "ros2-sim": cmd_piece, "list": cmd_list, "figures": cmd_figures, "montecarlo": cmd_montecarlo,
+            "agent": cmd_piece, "record": cmd_piece, "ros2-sim": cmd_piece, "list": cmd_list, "figures": cmd_figures, "montecarlo": cmd_montecarlo, "encounters": cmd_encounters,
             "compare": cmd_compare}
 
 

@@ -50,6 +50,7 @@ from protocol.scenario.model import (
     Supervision,
 )
 from protocol.scenario.plant import parse_plant
+from protocol.scenario.ranges import check_ranges
 from protocol.scenario.robots import ROOT_CONTROLLERS, SECTION_KEYS, robot_config
 
 
@@ -88,6 +89,7 @@ def parse(raw: dict) -> Scenario:
                         faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})),
                         placement=parse_placement(raw.get("placement", {}), ids), obstacles=_obstacles(raw.get("obstacles", [])),
                         plant=parse_plant(raw.get("plant", {}), [r.id for r in robots]))
+    check_ranges(scenario, robots_raw)
     for r in robots:
         if r.leader is not None and r.mpc is not None:
             available = scenario.plan_length(r.leader)

@@ -51,7 +51,8 @@ def test_the_constraint_is_the_distance_minus_the_radii_and_margin_and_empty_slo
 def test_with_nothing_in_range_the_problem_is_the_papers():
     """Avoidance on, every robot out of range: the chain's commands are the plain problem's."""
     _, plain, _ = reference_run("paper-c-chain5")
-    _, avoiding, summary = reference_run("paper-c-chain5", ("defaults.safety.avoid=true", "defaults.safety.range=0.5"))
+    _, avoiding, summary = reference_run("paper-c-chain5", ("defaults.safety.avoid=true", "defaults.safety.range=0.5",
+                                                            "defaults.safety.accept_short_range=true"))
     assert all(r["avoidance"]["steps"] == {"off": avoiding.steps} for r in list(summary["robots"].values())[1:])
     assert np.abs(avoiding.inputs - plain.inputs).max() < 1e-6
 
@@ -96,3 +97,25 @@ def test_a_robot_in_its_terminal_region_leaves_it_when_its_terminal_path_runs_in
     assert left, "no robot left terminal mode"
     assert all(d.mode != "terminal" and d.clearance >= -1e-3 for _, d in left)
     assert "terminal" in {m for step in record.modes for m in step}
+
+
+def test_a_sensing_range_shorter_than_an_escape_needs_is_refused_naming_the_field():
+    from agents.avoidance import needed_range
+    from protocol.scenario import ScenarioError
+
+    # the escape, by hand: at 50 turning at 0.3 rad per unit time, 7 to the side takes 0.97 (the
+    # arc's 47.7 ahead, the other's 48.4), simulated at dt = 0.2: 1.0; plus two steps of closing at 100
+    escape = needed_range(v_min=15.0, v_max=50.0, w_max=0.3, dt=0.2, clearance=7.0, other_speed=50.0)
+    assert escape.manoeuvre == "turn" and escape.time == pytest.approx(1.0) and 130.0 < escape.range < 145.0
+    slower = needed_range(v_min=15.0, v_max=50.0, w_max=0.3, dt=0.2, clearance=7.0, other_speed=30.0)
+    assert slower.range < escape.range  # a slower oncoming robot needs less warning
+    assert needed_range(v_min=15.0, v_max=50.0, w_max=0.0, dt=0.2, clearance=7.0, other_speed=50.0).range == np.inf  # no turn, no escape
+    path = scenario_path("crossing-formations")
+    assert load(path).robot("a1").avoid.range >= escape.range  # the shipped scenario meets it
+    with pytest.raises(ScenarioError) as error:
+        load(path, ["defaults.safety.range=40.0"])
+    assert error.value.field == "defaults.safety.range" and "set range >= 140" in str(error.value)
+    with pytest.raises(ScenarioError) as error:
+        load(path, ["robots.b2.safety.range=40.0"])
+    assert error.value.field == "robots.b2.safety.range"
+    assert load(path, ["defaults.safety.range=40.0", "defaults.safety.accept_short_range=true"]).robot("a1").avoid.range == 40.0

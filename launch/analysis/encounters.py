@@ -1,0 +1,155 @@
+"""`fleet encounters`: two formations meeting at random angles, in-process, on every core.
+
+The scenario is crossing-formations' kind: two chains behind waypoint roots ("a..." and
+"b..."), whose roots meet at the origin at the same moment. Trial t draws the encounter: chain
+b's whole layout (poses, headings, route) turned about the origin so that the angle between the
+two courses is `angle` (0: b runs alongside a, in the same direction; 90: the shipped crossing;
+180: head-on), shifted across its course by `offset`, and its root's speed `speed` (its start
+moved along its course so that it still reaches the origin when a's root does). Per trial: the
+smallest distance between any two robots against their safety distance, the steps under it,
+and whether each chain re-formed (every follower's final error within the chain criteria of
+paper-c: |dx|, |dy| <= 0.5, |dtheta| <= 0.05). Trial t's generator is the t-th child of
+SeedSequence(seed): results do not depend on the workers.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from launch.analysis.runner import run_in_process
+from launch.analysis.summary import robot_summary, separation
+from protocol.scenario import parse
+
+
+@dataclass(frozen=True)
+class EncounterDraw:
+    angles: tuple[float, float] = (0.0, 180.0)  # degrees between the two courses
+    offset: float = 10.0  # lateral offsets uniform in [-offset, offset]
+    speeds: tuple[float, float] | None = None  # b's root speed; None: within U, the middle half of its v range
+
+
+def _chains(raw: dict) -> tuple[dict, dict]:
+    roots = [r for r in raw["robots"] if r.get("controller") == "waypoints"]
+    if len(roots) != 2:
+        raise ValueError("an encounter needs two waypoint roots (crossing-formations' kind)")
+    return roots[0], roots[1]
+
+
+def encounter(raw: dict, *, angle: float, offset: float = 0.0, speed: float | None = None) -> dict:
+    """The tables with chain b turned so that its course makes `angle` degrees with a's, shifted by
+    `offset` across its course, its root at `speed`, both roots reaching the origin together."""
+    tables = copy.deepcopy(raw)
+    a, b = _chains(tables)
+    heading_a, heading_b = float(a["pose"][2]), float(b["pose"][2])
+    time_a = math.hypot(*a["pose"][:2]) / float(a["speed"])
+    speed = float(b["speed"]) if speed is None else float(speed)
+    turn = heading_a - math.radians(angle) - heading_b  # rotation of b's layout about the origin (90: the shipped crossing)
+    c, s = math.cos(turn), math.sin(turn)
+    course = heading_b + turn
+    across = (-math.sin(course) * offset, math.cos(course) * offset)
+    along = time_a * speed - math.hypot(*b["pose"][:2])  # move b's start back (or forward) along its course
+
+    def moved(x: float, y: float) -> list[float]:
+        x, y = c * x - s * y, s * x + c * y
+        return [x - math.cos(course) * along + across[0], y - math.sin(course) * along + across[1]]
+
+    b_ids = {b["id"]}
+    for robot in tables["robots"]:
+        if robot.get("leader") in b_ids:
+            b_ids.add(robot["id"])
+    for robot in tables["robots"]:
+        if robot["id"] in b_ids:
+            robot["pose"] = [*moved(*robot["pose"][:2]), float(robot["pose"][2] + turn)]
+    b["speed"] = speed
+    b["waypoints"] = [moved(*w) for w in b["waypoints"]]
+    return tables
+
+
+def draw_encounter(raw: dict, rng: np.random.Generator, draw: EncounterDraw) -> dict:
+    scenario = parse(raw)
+    _, b = _chains(raw)
+    bounds = scenario.robot(b["id"]).limits
+    lo, hi = draw.speeds or (bounds.v_min + 0.25 * (bounds.v_max - bounds.v_min), bounds.v_max - 0.25 * (bounds.v_max - bounds.v_min))
+    return {"angle": float(rng.uniform(*draw.angles)), "offset": float(rng.uniform(-draw.offset, draw.offset)),
+            "speed": float(rng.uniform(lo, hi))}
+
+
+def run_encounter(tables: dict) -> dict:
+    scenario = parse(tables)
+    record = run_in_process(scenario)
+    per_robot, unsafe = separation(scenario, record)
+    robots = [r.id for r in scenario.robots]
+    ratio = min(min(d / (scenario.robot(rid).safety_radius + scenario.robot(other.split(" ", 1)[1]).safety_radius)
+                    for other, d in per_robot[rid]["min_distance"].items() if other.startswith("robot "))
+                for rid in robots)
+    closest = min(((d, rid, other) for rid in robots for other, d in per_robot[rid]["min_distance"].items() if other.startswith("robot ")))
+    reformed = {}
+    for robot in scenario.robots:
+        if robot.leader is None:
+            continue
+        err = robot_summary(scenario, record, robot.id)["final_error"]
+        reformed[robot.id] = bool(abs(err["dx"]) <= 0.5 and abs(err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05)
+    xy = record.poses[0, :, :2]
+    start = min(float(np.hypot(*(xy[m] - xy[n]))) - scenario.robots[m].safety_radius - scenario.robots[n].safety_radius
+                for m in range(len(robots)) for n in range(m))
+    return {"min_distance": closest[0], "closest": [closest[1], closest[2].split(" ", 1)[1]], "min_ratio": ratio,
+            "unsafe_at_start": start < 0.0,
+            "unsafe_pairs": len(unsafe), "unsafe_steps": sum(p["steps_unsafe"] for p in unsafe),
+            "reformed": all(reformed.values()), "not_reformed": sorted(r for r, ok in reformed.items() if not ok)}
+
+
+def _one(job: tuple) -> dict:
+    raw, t, seed, draw = job
+    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(t + 1)[t])
+    drawn = draw_encounter(raw, rng, draw)
+    return {"trial": t, **drawn, **run_encounter(encounter(raw, **drawn))}
+
+
+def run_encounters(raw: dict, *, trials: int, seed: int, draw: EncounterDraw, workers: int, progress=None) -> list[dict]:
+    jobs = [(raw, t, seed, draw) for t in range(trials)]
+    results = []
+    if workers <= 1:
+        for job in jobs:
+            results.append(_one(job))
+            if progress:
+                progress(len(results), trials)
+        return results
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for result in pool.map(_one, jobs, chunksize=max(1, trials // (8 * workers))):
+            results.append(result)
+            if progress:
+                progress(len(results), trials)
+    return results
+
+
+def encounter_table(results: list[dict]) -> dict:
+    unsafe = [r for r in results if r["unsafe_pairs"] and not r["unsafe_at_start"]]
+    return {"trials": len(results), "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results), "not_reformed": sum(not r["reformed"] for r in results),
+            "smallest_ratio": min(r["min_ratio"] for r in results),
+            "unsafe_angles": sorted(round(r["angle"], 1) for r in unsafe)}
+
+
+def encounter_picture(results: list[dict], path: Path, title: str, safety: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, ax = plt.subplots(figsize=(8, 4.5))
+    angle = [r["angle"] for r in results]
+    ax.scatter(angle, [r["min_distance"] for r in results], c=["tab:red" if r["unsafe_pairs"] else "tab:blue" for r in results], s=14)
+    ax.axhline(safety, color="black", linewidth=0.8, linestyle="--", label=f"safety distance {safety:g}")
+    ax.set_xlabel("angle between the courses (degrees; 180: head-on)")
+    ax.set_ylabel("smallest distance between two robots")
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
