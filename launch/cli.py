@@ -145,6 +145,7 @@ def _analysis_parsers(sub) -> None:
     enc.add_argument("--angles", type=float, nargs=2, default=[0.0, 180.0], metavar=("LO", "HI"),
                      help="degrees between the two courses (180: head-on)")
     enc.add_argument("--offset", type=float, default=10.0, help="lateral offsets of the second formation in [-offset, offset]")
+    enc.add_argument("--speeds", type=float, nargs=2, metavar=("LO", "HI"), help="its root's speed (default: its own +-10%%)")
     enc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     enc.add_argument("--out", type=Path, help="output directory (default runs/encounters-<scenario>-seed<S>/)")
     compare = sub.add_parser("compare", help="are two runs' commands and final poses identical?")
@@ -397,7 +398,7 @@ def cmd_encounters(args) -> int:
     workers = args.workers or os.cpu_count() or 1
     out = args.out or Path("runs") / f"encounters-{scenario.name}-seed{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    draw = EncounterDraw(angles=tuple(args.angles), offset=args.offset)
+    draw = EncounterDraw(angles=tuple(args.angles), offset=args.offset, speeds=tuple(args.speeds) if args.speeds else None)
     print(f"{scenario.name}: {args.trials} encounters at {args.angles[0]:g}-{args.angles[1]:g} degrees, lateral offsets up to "
           f"{args.offset:g}, seed {args.seed}, {workers} workers")
     started = time.perf_counter()

@@ -5,7 +5,10 @@ The scenario is crossing-formations' kind: two chains behind waypoint roots ("a.
 b's whole layout (poses, headings, route) turned about the origin so that the angle between the
 two courses is `angle` (0: b runs alongside a, in the same direction; 90: the shipped crossing;
 180: head-on), shifted across its course by `offset`, and its root's speed `speed` (its start
-moved along its course so that it still reaches the origin when a's root does). Per trial: the
+moved along its course so that it still reaches the origin when a's root does; by default within
+10% of its shipped 30: the shipped chain's robust terminal law does not hold a chain behind a
+root much faster, encounter or not: at 34-42, 92 of 92 trials left b2 and b3 2.5-4.6 behind,
+with avoidance off too). Per trial: the
 smallest distance between any two robots against their safety distance, the steps under it,
 and whether each chain re-formed (every follower's final error within the chain criteria of
 paper-c: |dx|, |dy| <= 0.5, |dtheta| <= 0.05). Trial t's generator is the t-th child of
@@ -31,7 +34,7 @@ from protocol.scenario import parse
 class EncounterDraw:
     angles: tuple[float, float] = (0.0, 180.0)  # degrees between the two courses
     offset: float = 10.0  # lateral offsets uniform in [-offset, offset]
-    speeds: tuple[float, float] | None = None  # b's root speed; None: within U, the middle half of its v range
+    speeds: tuple[float, float] | None = None  # b's root speed; None: its shipped speed +-10% (within U)
 
 
 def _chains(raw: dict) -> tuple[dict, dict]:
@@ -72,10 +75,8 @@ def encounter(raw: dict, *, angle: float, offset: float = 0.0, speed: float | No
 
 
 def draw_encounter(raw: dict, rng: np.random.Generator, draw: EncounterDraw) -> dict:
-    scenario = parse(raw)
     _, b = _chains(raw)
-    bounds = scenario.robot(b["id"]).limits
-    lo, hi = draw.speeds or (bounds.v_min + 0.25 * (bounds.v_max - bounds.v_min), bounds.v_max - 0.25 * (bounds.v_max - bounds.v_min))
+    lo, hi = draw.speeds or (0.9 * float(b["speed"]), 1.1 * float(b["speed"]))
     return {"angle": float(rng.uniform(*draw.angles)), "offset": float(rng.uniform(-draw.offset, draw.offset)),
             "speed": float(rng.uniform(lo, hi))}
 

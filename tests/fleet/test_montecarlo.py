@@ -45,3 +45,23 @@ def test_montecarlo_bad_input_exits_2_naming_the_field(args, field):
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert field in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_encounters_do_not_depend_on_the_number_of_workers_and_the_command_writes_its_files(tmp_path):
+    from launch.analysis.encounters import EncounterDraw, run_encounters
+
+    raw = load_raw(scenario_path("crossing-formations"))
+    draw = EncounterDraw(angles=(100.0, 180.0), offset=5.0)
+    one = run_encounters(raw, trials=4, seed=3, draw=draw, workers=1)
+    two = run_encounters(raw, trials=4, seed=3, draw=draw, workers=2)
+    assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)
+    assert all(100.0 <= r["angle"] <= 180.0 and abs(r["offset"]) <= 5.0 for r in one)
+    out = tmp_path / "enc"
+    result = subprocess.run([*FLEET, "encounters", "crossing-formations", "--trials", "4", "--seed", "3", "--angles", "100", "180",
+                             "--offset", "5", "--workers", "2", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((out / "encounters.json").read_text())["results"] == one  # the command is the same study
+    assert (out / "encounters.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = subprocess.run([*FLEET, "encounters", "paper-c-chain5"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "two waypoint roots" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+

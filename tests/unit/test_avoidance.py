@@ -119,3 +119,14 @@ def test_a_sensing_range_shorter_than_an_escape_needs_is_refused_naming_the_fiel
         load(path, ["robots.b2.safety.range=40.0"])
     assert error.value.field == "robots.b2.safety.range"
     assert load(path, ["defaults.safety.range=40.0", "defaults.safety.accept_short_range=true"]).robot("a1").avoid.range == 40.0
+
+
+def test_an_encounter_at_90_degrees_is_the_shipped_crossing():
+    from launch.analysis.encounters import encounter
+
+    from protocol.scenario import load_raw
+
+    raw = load_raw(scenario_path("crossing-formations"))
+    turned = encounter(raw, angle=90.0)
+    for before, after in zip(raw["robots"], turned["robots"]):
+        assert after["pose"] == pytest.approx(before["pose"], abs=1e-9), before["id"]
