@@ -41,6 +41,7 @@ class AvoidParams:
     penalty: float = 1e5  # rho of the exact L1 penalty on the one slack of all distance constraints
     margin: float = 1.0  # added to the sum of the safety radii
     accept_short_range: bool = False  # run even where `range` is shorter than needed_range says (the risk taken knowingly)
+    prioritised: bool = False  # avoid only the robots ranked before it and those that do not avoid (Scenario.ignored_by)
 
 
 @dataclass(frozen=True)

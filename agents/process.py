@@ -98,6 +98,7 @@ class Agent:
         self.leader_plan_length = scenario.plan_length(self.leader) if self.leader else None
         self.avoid = self.robot.avoid
         self.gives_way = frozenset(scenario.gives_way_to(robot_id)) if self.avoid else frozenset()
+        self.ignored = scenario.ignored_by(robot_id)
         self.watched: dict[str, int] = {}  # robots whose decisions this one subscribes to for avoidance -> last step in reach
         self.plans: dict[str, dict[int, np.ndarray]] = {}  # the neighbours' plans, by the first step a plan covers
         self.neighbour_shifted = 0  # neighbours' plans used shifted (late or missing)
@@ -371,6 +372,8 @@ class Agent:
         self._unwatch_stale(k)
         out = []
         for n in in_range(pose.pose, measured, self.avoid.range, exclude=self.robot_id):
+            if n in self.ignored:
+                continue  # it gives way to this robot ([safety] prioritised)
             plans = self.leader_plans if n == self.leader else self.plans.get(n)
             plan = initial_plan(self.plan_lengths[n]) if k == 0 or plans is None else plans.get(k)
             if plan is None:

@@ -73,10 +73,10 @@ def neighbours(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: di
     avoid = scenario.robot(robot_id).avoid
     if avoid is None:
         return ()
-    ahead = set(scenario.gives_way_to(robot_id))
+    ahead, ignored = set(scenario.gives_way_to(robot_id)), scenario.ignored_by(robot_id)
     return tuple(Neighbour(n, poses[n], sent_plan(scenario, n, k, plans) if n in ahead else standing(scenario, n),
                            scenario.robot(n).safety_radius)
-                 for n in in_range(poses[robot_id], poses, avoid.range, exclude=robot_id))
+                 for n in in_range(poses[robot_id], poses, avoid.range, exclude=robot_id) if n not in ignored)
 
 
 def standing(scenario: Scenario, robot_id: str):

@@ -213,6 +213,22 @@ class Scenario:
         one still does not run into a robot in its way."""
         return self._ranked[: self._ranked.index(robot_id)]
 
+    def ignored_by(self, robot_id: str) -> frozenset[str]:
+        """The robots robot_id does not avoid at all: with [safety] prioritised = true, the robots
+        ranked after it that avoid (they give way to it: prioritised planning, pure); otherwise
+        none (it avoids them as they stand). Why a choice: when formations meet at speed, the
+        earlier-ranked robot swerving round a later-ranked one that it sees standing still
+        spoils the path the later one planned round it (fleet encounters on crossing-formations,
+        200 encounters at 0-180 degrees: a pair under the safety distance in 74 trials with
+        "as they stand", 8 with prioritised); forming up from scattered starts at low speed,
+        the mutual caution helps (wedge7-scattered: 0 pairs under it as they stand, 2 with
+        prioritised). docs/avoidance.md."""
+        avoid = self.robot(robot_id).avoid
+        if avoid is None or not avoid.prioritised:
+            return frozenset()
+        after = self._ranked[self._ranked.index(robot_id) + 1:]
+        return frozenset(rid for rid in after if self.robot(rid).avoid is not None)
+
     @functools.cached_property
     def _ranked(self) -> tuple[str, ...]:
         def depth(rid):

@@ -43,7 +43,7 @@ MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "inva
 ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 SBC_KEYS = ("k1", "k2", "d")
 TRACKING_KEYS = ("k", "d", "leader_v", "leader_w")
-SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range")
+SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised")
 SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "tracking": TRACKING_KEYS, "safety": SAFETY_KEYS}
 ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
                "limits", "mpc", "robust", "sbc", "tracking", "safety")
@@ -285,10 +285,12 @@ def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | Non
     if margin < 0:
         raise ScenarioError(names.get("margin", f"{field}.margin"), f"must be >= 0, got {margin}")
     penalty = positive(as_number(*lookup(safety, names, "penalty", field, 1e5)), names.get("penalty", f"{field}.penalty"))
-    accept, accept_name = lookup(safety, names, "accept_short_range", field, False)
-    if not isinstance(accept, bool):
-        raise ScenarioError(accept_name, f"must be true or false, got {describe(accept)}")
-    return AvoidParams(range=reach, margin=margin, penalty=penalty, accept_short_range=accept)
+    flags = {}
+    for key in ("accept_short_range", "prioritised"):
+        flags[key], flag_name = lookup(safety, names, key, field, False)
+        if not isinstance(flags[key], bool):
+            raise ScenarioError(flag_name, f"must be true or false, got {describe(flags[key])}")
+    return AvoidParams(range=reach, margin=margin, penalty=penalty, **flags)
 
 
 def _route(table: dict, where: str, limits: InputBounds | None) -> Route:

@@ -123,7 +123,6 @@ def test_a_sensing_range_shorter_than_an_escape_needs_is_refused_naming_the_fiel
 
 def test_an_encounter_at_90_degrees_is_the_shipped_crossing():
     from launch.analysis.encounters import encounter
-
     from protocol.scenario import load_raw
 
     raw = load_raw(scenario_path("crossing-formations"))
