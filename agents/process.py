@@ -375,7 +375,10 @@ class Agent:
             if n in self.ignored:
                 continue  # it gives way to this robot ([safety] prioritised)
             plans = self.leader_plans if n == self.leader else self.plans.get(n)
-            plan = initial_plan(self.plan_lengths[n]) if k == 0 or plans is None else plans.get(k)
+            if k == 0:
+                plan = self.scenario.first_plan(n) if n in self.gives_way else initial_plan(self.plan_lengths[n])
+            else:
+                plan = initial_plan(self.plan_lengths[n]) if plans is None else plans.get(k)
             if plan is None:
                 if not (self.mode == "realtime" and time.monotonic() - self._pose_seen_at > self.wait):
                     return None
