@@ -207,8 +207,14 @@ class Scenario:
     def gives_way_to(self, robot_id: str) -> tuple[str, ...]:
         """The robots ranked before robot_id: it avoids their predicted paths (their transmitted
         plans rolled out); the robots ranked after it it avoids only as they stand (their
-        measured pose, no plan), because they give way to it. Rank: depth in the formation graph
-        (roots first), then the order of [[robots]]. Why: when two robots avoid each other's
+        measured pose, no plan), because they give way to it (or not at all: ignored_by). Rank:
+        formation by formation in the order of their roots in [[robots]], within one by depth
+        in the formation graph (root first), then the order of [[robots]]; with one formation,
+        depth then order. So when formations meet, the later one gives way to the whole earlier
+        one: ranked by depth across formations, the earlier formation's followers gave way to
+        the later one's root, which swerved round the earlier root into their path (fleet
+        encounters, crossing-formations with prioritised: 8 of 200 encounters with a pair under
+        the safety distance by depth, 3 by formation). Why a rank: when two robots avoid each other's
         last plans, both swerve at once and neither prediction holds (two leaders reaching a
         crossing together swerve alike and still meet: measured 4.50 apart with a safety
         distance of 6); when only the later-ranked one plans round the other's path, the path
@@ -233,8 +239,8 @@ class Scenario:
         none (it avoids them as they stand). Why a choice: when formations meet at speed, the
         earlier-ranked robot swerving round a later-ranked one that it sees standing still
         spoils the path the later one planned round it (fleet encounters on crossing-formations,
-        200 encounters at 0-180 degrees: a pair under the safety distance in 74 trials with
-        "as they stand", 8 with prioritised); forming up from scattered starts at low speed,
+        200 encounters at 0-180 degrees, ranked by formation: a pair under the safety distance
+        in 133 trials with "as they stand", 3 with prioritised); forming up from scattered starts at low speed,
         the mutual caution helps (wedge7-scattered: 0 pairs under it as they stand, 2 with
         prioritised). docs/avoidance.md."""
         avoid = self.robot(robot_id).avoid
@@ -248,8 +254,12 @@ class Scenario:
         def depth(rid):
             leader = self.robot(rid).leader
             return 0 if leader is None else 1 + depth(leader)
+
+        def root(rid):
+            leader = self.robot(rid).leader
+            return rid if leader is None else root(leader)
         order = {r.id: n for n, r in enumerate(self.robots)}
-        return tuple(sorted(order, key=lambda rid: (depth(rid), order[rid])))
+        return tuple(sorted(order, key=lambda rid: (order[root(rid)], depth(rid), order[rid])))
 
     def sensing_reach(self, robot_id: str) -> float | None:
         """How far the world measures other robots for robot_id (its Pose's `measured`): the
