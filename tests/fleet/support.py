@@ -38,8 +38,9 @@ def assert_none_left(run_dir: Path, timeout: float = 5.0) -> None:
 
 
 def fleet_run_command(run_dir: Path, name: str, *args: str) -> list[str]:
-    """`fleet run SCENARIO --run-dir RUN_DIR --quiet ARGS` of a shipped scenario."""
-    return [*FLEET, "run", str(scenario_path(name)), "--run-dir", str(run_dir), "--quiet", *args]
+    """`fleet run SCENARIO --run-dir RUN_DIR --quiet ARGS` of a shipped scenario (or a .toml file's path)."""
+    path = name if name.endswith(".toml") else str(scenario_path(name))
+    return [*FLEET, "run", path, "--run-dir", str(run_dir), "--quiet", *args]
 
 
 def start_fleet(run_dir: Path, name: str, *args: str) -> subprocess.Popen:

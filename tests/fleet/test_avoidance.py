@@ -66,3 +66,22 @@ def test_the_crossing_distributed_in_lockstep_reports_the_same_unsafe_pairs_and_
     frame = read_recording(tmp_path / "run.rrd", free_port())
     sizes = [np.asarray(row.tolist(), dtype=float) for row in frame["/map/bodies:Ellipses2D:half_sizes"].dropna()]
     assert sizes and all(np.allclose(row[:, 0], [3.0, 3.0, 3.0, 3.0, 4.5, 3.0]) for row in sizes)
+
+
+def test_a_head_on_encounter_keeps_every_pair_apart_in_lockstep_bit_identical_to_in_process(tmp_path):
+    """crossing-formations turned head-on (fleet encounters' geometry, 2 apart across the course):
+    no pair under the safety distance, and the same run over Zenoh as in one process."""
+    from launch.analysis.encounters import encounter
+    from protocol.scenario import dumps, load_raw, parse
+    from tests.support import run_summarised
+
+    tables = encounter(load_raw(scenario_path("crossing-formations")), angle=180.0, offset=2.0)
+    path = tmp_path / "head-on.toml"
+    path.write_text(dumps(tables))
+    _, _, reference = run_summarised(parse(tables))
+    assert reference["unsafe_pairs"] == []
+    result = run_fleet(tmp_path / "run", str(path))
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = summary_of(tmp_path / "run")
+    assert_bit_identical(summary, reference)
+    assert summary["unsafe_pairs"] == []
