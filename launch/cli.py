@@ -144,7 +144,8 @@ def _analysis_parsers(sub) -> None:
     enc.add_argument("--seed", type=int, default=1)
     enc.add_argument("--angles", type=float, nargs=2, default=[0.0, 180.0], metavar=("LO", "HI"),
                      help="degrees between the two courses (180: head-on)")
-    enc.add_argument("--offset", type=float, default=10.0, help="lateral offsets of the second formation in [-offset, offset]")
+    enc.add_argument("--offset", type=float,
+                     help="lateral offsets of the second formation in [-offset, offset] (default 10); obstacle fields: of the obstacles (default 20)")
     enc.add_argument("--speeds", type=float, nargs=2, metavar=("LO", "HI"), help="its root's speed (default: its own +-10%%)")
     enc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     enc.add_argument("--out", type=Path, help="output directory (default runs/encounters-<scenario>-seed<S>/)")
@@ -386,21 +387,29 @@ def cmd_montecarlo(args) -> int:
 def cmd_encounters(args) -> int:
     import os
 
-    from launch.analysis.encounters import EncounterDraw, encounter_picture, encounter_table, run_encounters
+    from launch.analysis.encounters import EncounterDraw, FieldDraw, encounter_picture, encounter_table, kind, run_encounters
     from protocol.scenario import load_raw, parse
 
-    if not args.trials > 0 or args.offset < 0 or args.workers < 0 or not 0 <= args.angles[0] <= args.angles[1] <= 180:
+    if not args.trials > 0 or (args.offset is not None and args.offset < 0) or args.workers < 0 or not 0 <= args.angles[0] <= args.angles[1] <= 180:
         return _usage("fleet encounters: --trials > 0, --offset >= 0, --workers >= 0 and 0 <= --angles LO <= HI <= 180")
     raw = load_raw(args.scenario, args.overrides)
     scenario = parse(raw)
-    if sum(r.controller == "waypoints" for r in scenario.robots) != 2:
-        return _usage(f"fleet encounters: {args.scenario} needs two waypoint roots (crossing-formations' kind)")
+    what = kind(raw)
+    if what is None:
+        return _usage(f"fleet encounters: {args.scenario} needs two waypoint roots (crossing-formations' kind) "
+                      "or one and obstacles (obstacle-field's)")
     workers = args.workers or os.cpu_count() or 1
     out = args.out or Path("runs") / f"encounters-{scenario.name}-seed{args.seed}"
     out.mkdir(parents=True, exist_ok=True)
-    draw = EncounterDraw(angles=tuple(args.angles), offset=args.offset, speeds=tuple(args.speeds) if args.speeds else None)
-    print(f"{scenario.name}: {args.trials} encounters at {args.angles[0]:g}-{args.angles[1]:g} degrees, lateral offsets up to "
-          f"{args.offset:g}, seed {args.seed}, {workers} workers")
+    if what == "formations":
+        draw = EncounterDraw(angles=tuple(args.angles), offset=10.0 if args.offset is None else args.offset,
+                             speeds=tuple(args.speeds) if args.speeds else None)
+        print(f"{scenario.name}: {args.trials} encounters at {args.angles[0]:g}-{args.angles[1]:g} degrees, lateral offsets up to "
+              f"{args.offset:g}, seed {args.seed}, {workers} workers")
+    else:
+        draw = FieldDraw() if args.offset is None else FieldDraw(lateral=args.offset)
+        print(f"{scenario.name}: {args.trials} random obstacle fields ({len(scenario.obstacles)} obstacles within {draw.lateral:g} "
+              f"of the route), seed {args.seed}, {workers} workers")
     started = time.perf_counter()
     results = run_encounters(raw, trials=args.trials, seed=args.seed, draw=draw, workers=workers,
                              progress=lambda done, total: _progress(done, total, "encounter"))
@@ -410,7 +419,8 @@ def cmd_encounters(args) -> int:
           f"{summary['not_reformed']}; smallest distance / safety distance {summary['smallest_ratio']:.3f}"
           + (f"; unsafe at angles {summary['unsafe_angles']}" if summary["unsafe_angles"] else ""))
     (out / "encounters.json").write_text(json.dumps({"scenario": scenario.name, "trials": args.trials, "seed": args.seed,
-                                                      "angles": args.angles, "offset": args.offset, "overrides": args.overrides,
+                                                      "angles": args.angles, "offset": draw.offset if what == "formations" else draw.lateral,
+                                                      "overrides": args.overrides,
                                                       "summary": summary, "results": results}, indent=1) + "\n")
     safety = 2 * scenario.robots[0].safety_radius
     encounter_picture(results, out / "encounters.png", f"{scenario.name}: {args.trials} encounters, seed {args.seed}", safety)

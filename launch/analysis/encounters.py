@@ -1,4 +1,5 @@
-"""`fleet encounters`: two formations meeting at random angles, in-process, on every core.
+"""`fleet encounters`: two formations meeting at random angles, or one formation through random
+obstacle fields, in-process, on every core.
 
 The scenario is crossing-formations' kind: two chains behind waypoint roots ("a..." and
 "b..."), whose roots meet at the origin at the same moment. Trial t draws the encounter: chain
@@ -13,6 +14,13 @@ smallest distance between any two robots against their safety distance, the step
 and whether each chain re-formed (every follower's final error within the chain criteria of
 paper-c: |dx|, |dy| <= 0.5, |dtheta| <= 0.05). Trial t's generator is the t-th child of
 SeedSequence(seed): results do not depend on the workers.
+
+An obstacle-field kind of scenario (one waypoint root, obstacles) gets random obstacle fields
+instead: as many obstacles as it has, each centred on a point of the root's route (uniform in
+arc length between 15% and 65% of it, where the shipped field lies, which leaves the chain
+about 10 s to re-form) shifted across it by up to `lateral`, of a radius uniform
+between the scenario's smallest and largest, none closer to another than a robot's width (so
+that a robot can pass between), the route itself unchanged.
 """
 
 from __future__ import annotations
@@ -35,6 +43,48 @@ class EncounterDraw:
     angles: tuple[float, float] = (0.0, 180.0)  # degrees between the two courses
     offset: float = 10.0  # lateral offsets uniform in [-offset, offset]
     speeds: tuple[float, float] | None = None  # b's root speed; None: its shipped speed +-10% (within U)
+
+
+FIELD_FROM, FIELD_UNTIL = 0.15, 0.65  # the share of the route's length obstacles are drawn along (the shipped field's)
+
+
+@dataclass(frozen=True)
+class FieldDraw:
+    lateral: float = 20.0  # obstacle centres at most this far across the route
+
+
+def kind(raw: dict) -> str | None:
+    """"formations" (two waypoint roots), "field" (one waypoint root and obstacles), else None."""
+    roots = [r for r in raw["robots"] if r.get("controller") == "waypoints"]
+    if len(roots) == 2:
+        return "formations"
+    if len(roots) == 1 and raw.get("obstacles"):
+        return "field"
+    return None
+
+
+def obstacle_field(raw: dict, rng: np.random.Generator, draw: FieldDraw) -> dict:
+    """The tables with their obstacles drawn anew along the waypoint root's route."""
+    tables = copy.deepcopy(raw)
+    root = next(r for r in tables["robots"] if r.get("controller") == "waypoints")
+    route = np.array([root["pose"][:2], *root["waypoints"]], dtype=np.float64)
+    legs = np.diff(route, axis=0)
+    lengths = np.hypot(*legs.T)
+    ends = np.cumsum(lengths)
+    radii = [float(o["radius"]) for o in raw["obstacles"]]
+    gap = 2.0 * max(robot.safety_radius for robot in parse(raw).robots)
+    placed: list[dict] = []
+    while len(placed) < len(radii):
+        s = rng.uniform(FIELD_FROM, FIELD_UNTIL) * ends[-1]
+        leg = int(np.searchsorted(ends, s))
+        along = (s - (ends[leg] - lengths[leg])) / lengths[leg]
+        normal = np.array([-legs[leg][1], legs[leg][0]]) / lengths[leg]
+        centre = route[leg] + along * legs[leg] + rng.uniform(-draw.lateral, draw.lateral) * normal
+        radius = float(rng.uniform(min(radii), max(radii)))
+        if all(math.hypot(*(centre - np.array(o["center"]))) >= radius + o["radius"] + gap for o in placed):
+            placed.append({"center": [float(centre[0]), float(centre[1])], "radius": radius})
+    tables["obstacles"] = placed
+    return tables
 
 
 def _chains(raw: dict) -> tuple[dict, dict]:
@@ -99,6 +149,9 @@ def run_encounter(tables: dict) -> dict:
     xy = record.poses[0, :, :2]
     start = min(float(np.hypot(*(xy[m] - xy[n]))) - scenario.robots[m].safety_radius - scenario.robots[n].safety_radius
                 for m in range(len(robots)) for n in range(m))
+    if scenario.obstacles:  # the nearest approach to an obstacle's edge, against the robot's safety radius
+        ratio = min(ratio, min((d - scenario.obstacles[int(name.split()[1])].radius) / scenario.robot(rid).safety_radius
+                               for rid in robots for name, d in per_robot[rid]["min_distance"].items() if name.startswith("obstacle")))
     return {"min_distance": closest[0], "closest": [closest[1], closest[2].split(" ", 1)[1]], "min_ratio": ratio,
             "unsafe_at_start": start < 0.0,
             "unsafe_pairs": len(unsafe), "unsafe_steps": sum(p["steps_unsafe"] for p in unsafe),
@@ -108,6 +161,9 @@ def run_encounter(tables: dict) -> dict:
 def _one(job: tuple) -> dict:
     raw, t, seed, draw = job
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(t + 1)[t])
+    if isinstance(draw, FieldDraw):
+        tables = obstacle_field(raw, rng, draw)
+        return {"trial": t, "obstacles": tables["obstacles"], **run_encounter(tables)}
     drawn = draw_encounter(raw, rng, draw)
     return {"trial": t, **drawn, **run_encounter(encounter(raw, **drawn))}
 
@@ -133,7 +189,8 @@ def encounter_table(results: list[dict]) -> dict:
     unsafe = [r for r in results if r["unsafe_pairs"] and not r["unsafe_at_start"]]
     return {"trials": len(results), "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results), "not_reformed": sum(not r["reformed"] for r in results),
             "smallest_ratio": min(r["min_ratio"] for r in results),
-            "unsafe_angles": sorted(round(r["angle"], 1) for r in unsafe)}
+            "unsafe_angles": sorted(round(r["angle"], 1) for r in unsafe if "angle" in r),
+            "unsafe_trial_ids": [r["trial"] for r in unsafe]}
 
 
 def encounter_picture(results: list[dict], path: Path, title: str, safety: float) -> None:
@@ -143,11 +200,17 @@ def encounter_picture(results: list[dict], path: Path, title: str, safety: float
     import matplotlib.pyplot as plt
 
     figure, ax = plt.subplots(figsize=(8, 4.5))
-    angle = [r["angle"] for r in results]
-    ax.scatter(angle, [r["min_distance"] for r in results], c=["tab:red" if r["unsafe_pairs"] else "tab:blue" for r in results], s=14)
-    ax.axhline(safety, color="black", linewidth=0.8, linestyle="--", label=f"safety distance {safety:g}")
-    ax.set_xlabel("angle between the courses (degrees; 180: head-on)")
-    ax.set_ylabel("smallest distance between two robots")
+    colours = ["tab:red" if r["unsafe_pairs"] else "tab:blue" for r in results]
+    if "angle" in results[0]:
+        ax.scatter([r["angle"] for r in results], [r["min_distance"] for r in results], c=colours, s=14)
+        ax.axhline(safety, color="black", linewidth=0.8, linestyle="--", label=f"safety distance {safety:g}")
+        ax.set_xlabel("angle between the courses (degrees; 180: head-on)")
+        ax.set_ylabel("smallest distance between two robots")
+    else:  # obstacle fields
+        ax.scatter([r["trial"] for r in results], [r["min_ratio"] for r in results], c=colours, s=14)
+        ax.axhline(1.0, color="black", linewidth=0.8, linestyle="--", label="the safety distance")
+        ax.set_xlabel("trial (a random obstacle field each)")
+        ax.set_ylabel("smallest distance / safety distance")
     ax.set_title(title)
     ax.legend()
     ax.grid(alpha=0.3)

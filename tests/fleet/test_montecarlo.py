@@ -65,3 +65,13 @@ def test_encounters_do_not_depend_on_the_number_of_workers_and_the_command_write
     bad = subprocess.run([*FLEET, "encounters", "paper-c-chain5"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "two waypoint roots" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
+
+def test_obstacle_fields_do_not_depend_on_the_number_of_workers():
+    from launch.analysis.encounters import FieldDraw, run_encounters
+
+    raw = load_raw(scenario_path("obstacle-field"))
+    one = run_encounters(raw, trials=2, seed=5, draw=FieldDraw(), workers=1)
+    two = run_encounters(raw, trials=2, seed=5, draw=FieldDraw(), workers=2)
+    assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True)
+    assert all(len(r["obstacles"]) == len(raw["obstacles"]) for r in one)
+    assert one[0]["obstacles"] != raw["obstacles"]  # a field of its own
