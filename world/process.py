@@ -58,6 +58,7 @@ class World:
             raise ValueError(f"a {scenario.plant.kind} plant runs in real time only (--mode realtime)")
         self.mode, self.rtf, self.timeout = mode, rtf, timeout
         self.ids = tuple(r.id for r in scenario.robots)
+        self._index = {rid: n for n, rid in enumerate(self.ids)}
         self.leaders = {r.id: r.leader for r in scenario.robots}
         self.plan_lengths = {rid: scenario.plan_length(rid) for rid in self.ids}
         # collision avoidance: per robot that avoids, (its reach, the indices of the other robots)
@@ -221,10 +222,6 @@ class World:
             if role == "robot" and not live and ident in self.ids and self.k < self.scenario.steps:
                 self.lost[ident], self.lost_ns[ident] = self.k, received_ns
                 self.log.error("robot %s lost at step %d: its liveliness token vanished", ident, self.k)
-
-    @property
-    def _index(self) -> dict[str, int]:
-        return self.__dict__.setdefault("_index_map", {rid: n for n, rid in enumerate(self.ids)})
 
     def alive(self, rid: str) -> bool:
         return bool(self.instances.get(("robot", rid)))

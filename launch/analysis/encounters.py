@@ -27,12 +27,12 @@ from __future__ import annotations
 
 import copy
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from launch.analysis.montecarlo import run_trials
 from launch.analysis.runner import run_in_process
 from launch.analysis.summary import robot_summary, separation
 from protocol.scenario import parse
@@ -168,26 +168,15 @@ def _one(job: tuple) -> dict:
     return {"trial": t, **drawn, **run_encounter(encounter(raw, **drawn))}
 
 
-def run_encounters(raw: dict, *, trials: int, seed: int, draw: EncounterDraw, workers: int, progress=None) -> list[dict]:
-    jobs = [(raw, t, seed, draw) for t in range(trials)]
-    results = []
-    if workers <= 1:
-        for job in jobs:
-            results.append(_one(job))
-            if progress:
-                progress(len(results), trials)
-        return results
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for result in pool.map(_one, jobs, chunksize=max(1, trials // (8 * workers))):
-            results.append(result)
-            if progress:
-                progress(len(results), trials)
-    return results
+def run_encounters(raw: dict, *, trials: int, seed: int, draw, workers: int, progress=None) -> list[dict]:
+    """draw: EncounterDraw (two formations) or FieldDraw (obstacle fields)."""
+    return run_trials(_one, [(raw, t, seed, draw) for t in range(trials)], workers=workers, progress=progress)
 
 
 def encounter_table(results: list[dict]) -> dict:
     unsafe = [r for r in results if r["unsafe_pairs"] and not r["unsafe_at_start"]]
-    return {"trials": len(results), "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results), "not_reformed": sum(not r["reformed"] for r in results),
+    return {"trials": len(results), "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results),
+            "not_reformed": sum(not r["reformed"] for r in results),
             "smallest_ratio": min(r["min_ratio"] for r in results),
             "unsafe_angles": sorted(round(r["angle"], 1) for r in unsafe if "angle" in r),
             "unsafe_trial_ids": [r["trial"] for r in unsafe]}

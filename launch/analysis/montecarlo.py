@@ -182,20 +182,24 @@ def _one(job: tuple) -> dict:
 
 
 def run_study(raw: dict, *, trials: int, seed: int, draw: Draw, workers: int, progress=None) -> list[dict]:
-    jobs = [(raw, t, seed, draw) for t in range(trials)]
+    return run_trials(_one, [(raw, t, seed, draw) for t in range(trials)], workers=workers, progress=progress)
+
+
+def run_trials(one, jobs: list, *, workers: int, progress=None) -> list[dict]:
+    """[one(job) for job in jobs], in this process (workers <= 1) or on a pool, in order;
+    progress(done, total) after each (the Monte Carlo studies and fleet encounters)."""
+    results = []
     if workers <= 1:
-        results = []
         for job in jobs:
-            results.append(_one(job))
+            results.append(one(job))
             if progress:
-                progress(len(results), trials)
+                progress(len(results), len(jobs))
         return results
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        results = []
-        for result in pool.map(_one, jobs, chunksize=max(1, trials // (8 * workers))):
+        for result in pool.map(one, jobs, chunksize=max(1, len(jobs) // (8 * workers))):
             results.append(result)
             if progress:
-                progress(len(results), trials)
+                progress(len(results), len(jobs))
     return results
 
 

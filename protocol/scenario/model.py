@@ -243,11 +243,17 @@ class Scenario:
         in 133 trials with "as they stand", 3 with prioritised); forming up from scattered starts at low speed,
         the mutual caution helps (wedge7-scattered: 0 pairs under it as they stand, 2 with
         prioritised). docs/avoidance.md."""
-        avoid = self.robot(robot_id).avoid
-        if avoid is None or not avoid.prioritised:
-            return frozenset()
-        after = self._ranked[self._ranked.index(robot_id) + 1:]
-        return frozenset(rid for rid in after if self.robot(rid).avoid is not None)
+        return self._ignored[robot_id]
+
+    @functools.cached_property
+    def _ignored(self) -> dict[str, frozenset[str]]:
+        """ignored_by, once per scenario (the in-process runner asks every step for every robot)."""
+        out = {}
+        for n, rid in enumerate(self._ranked):
+            avoid = self.robot(rid).avoid
+            out[rid] = frozenset() if avoid is None or not avoid.prioritised else frozenset(
+                other for other in self._ranked[n + 1:] if self.robot(other).avoid is not None)
+        return out
 
     @functools.cached_property
     def _ranked(self) -> tuple[str, ...]:

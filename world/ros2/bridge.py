@@ -34,6 +34,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from std_msgs.msg import String
 
+from protocol.scenario.ranges import top_speed
 from world.model import rollout_poses
 from world.ros2 import rviz
 from world.ros2.node import Ros, take_all
@@ -65,12 +66,14 @@ class Ros2Plant:
         self._stale: set[str] = set()
         self.gates = {}
         for r in scenario.robots:
-            bounds = r.limits
-            top_speed = max(abs(bounds.v_min), abs(bounds.v_max)) if bounds else max((abs(s.v) for s in r.script), default=1.0)
-            top_turn = max(abs(bounds.w_min), abs(bounds.w_max)) if bounds else max((abs(s.w) for s in r.script), default=1.0)
+            turns = [abs(s.w) for s in r.script] + ([abs(r.limits.w_min), abs(r.limits.w_max)] if r.limits else [])
             own = plant.robot(r.id)
-            self.gates[r.id] = OdomGate(frame=own.odom_frame, frames=Frames(own.origin, plant.scale), top_speed=top_speed,
-                                        top_turn=top_turn, jump=plant.jump, slack=plant.jump_slack, timeout=plant.odom_timeout)
+            self.gates[r.id] = OdomGate(frame=own.odom_frame, frames=Frames(own.origin, plant.scale), top_speed=top_speed(r),
+                                        top_turn=max(turns, default=0.0), jump=plant.jump, slack=plant.jump_slack,
+                                        timeout=plant.odom_timeout)
+        # for RViz, per robot: its leader's index and its set point, or None (a root)
+        self._slots = [None if r.leader is None else (self.ids.index(r.leader), r.setpoint.cartesian) for r in scenario.robots]
+        self._radii = [r.safety_radius * plant.scale for r in scenario.robots]
         self.poses = np.array([r.pose for r in scenario.robots], dtype=np.float64)  # the last accepted, fleet frame
         self.decisions: dict[str, object] = {}
         self._sent = np.zeros(len(self.ids), dtype=bool)  # a command went out during the current step
@@ -228,19 +231,19 @@ class Ros2Plant:
         poses = self.poses
         robots, status = [], {}
         for n, rid in enumerate(self.ids):
-            robot = self.scenario.robot(rid)
             decision = self.decisions.get(rid)
             if decision is not None and decision.k == k:
                 rolled = rollout_poses(poses[n], np.vstack([inputs[n], decision.plan]), self.dt)
                 self._plan_pub[n].publish(rviz.path(frame, stamp, [(x * scale, y * scale, t) for x, y, t in rolled]))
             slot = None
-            if robot.leader is not None:
-                lx, ly, lt = poses[self.ids.index(robot.leader)]
-                dx, dy = robot.setpoint.cartesian
+            if self._slots[n] is not None:
+                leader, (dx, dy) = self._slots[n]
+                lx, ly, lt = poses[leader]
                 slot = ((lx + math.cos(lt) * dx - math.sin(lt) * dy) * scale, (ly + math.sin(lt) * dx + math.cos(lt) * dy) * scale)
             x, y, theta = poses[n]
-            robots.append((n, rid, (x * scale, y * scale, theta), robot.safety_radius * scale, slot))
-            status[rid] = {"mode": None if decision is None else decision.mode, "leader": robot.leader,
+            robots.append((n, rid, (x * scale, y * scale, theta), self._radii[n], slot))
+            status[rid] = {"mode": None if decision is None else decision.mode,
+                           "leader": None if self._slots[n] is None else self.ids[self._slots[n][0]],
                            "errors": None if decision is None else decision.errors, "cmd": [float(inputs[n, 0]) * scale, float(inputs[n, 1])],
                            "fresh": rid not in self._stale}
         self._markers_pub.publish(rviz.markers(frame, stamp, robots))
