@@ -103,6 +103,7 @@ def _piece_parsers(sub) -> None:
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode)")
     router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT")
     router.add_argument("--config", help="json5 router configuration (authentication, access control)")
+    router.add_argument("--ignore-stop", action="store_true", help=argparse.SUPPRESS)  # test double: faults.ignore_stop = ["router"]
     world = sub.add_parser("world", help="the world process (plant)")
     _scenario_args(world)
     _bus_args(world)

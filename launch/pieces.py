@@ -20,7 +20,7 @@ def run_piece(args, scenario) -> int:
     name = args.command if args.command != "agent" else f"agent-{args.robot}"
     log = process_logger(name)
     stop_flag = StopFlag()  # the recorder's loop winds down on it
-    if args.command == "agent" and args.robot in scenario.faults.ignore_stop:
+    if (args.command == "agent" and args.robot in scenario.faults.ignore_stop) or getattr(args, "ignore_stop", False):
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # test double: a process that ignores SIGINT and SIGTERM
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     elif args.command == "record":  # rerun swallows exceptions raised inside its calls: use a flag

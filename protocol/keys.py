@@ -5,6 +5,7 @@
     fleet/<run>/world/clock               world -> all             Clock: start, done, abort
     fleet/<run>/robot/<robot>/decision    robot -> world, its followers, observers
                                                                    Decision: u(k), plan u_hat(.; k+1) (step 2d), telemetry
+    fleet/<run>/recorder/report           recorder -> launcher     RecordReport: what the recording holds and misses, at its close
     fleet/<run>/alive/<role>/<id>/<instance>   liveliness tokens (role: world, robot, recorder)
 
     fleet/_hosts/<host>/request           launcher -> host daemon    sealed requests (launch/hosts/keys.py)
@@ -29,6 +30,7 @@ ROOT = "fleet"
 NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # run ids, robot ids and instance ids: one key chunk
 ROBOT_FAMILIES = ("decision",)
 WORLD = "world"
+RECORDER = "recorder"
 
 
 def check_name(name: str, what: str) -> str:
@@ -68,6 +70,10 @@ class Keys:
     def poses(self) -> str:
         return f"{self.prefix}/world/poses"
 
+    @property
+    def record_report(self) -> str:
+        return f"{self.prefix}/recorder/report"
+
     def decision(self, robot: str) -> str:
         return f"{self.prefix}/robot/{robot}/decision"
 
@@ -105,6 +111,8 @@ class Keys:
             return "clock", WORLD
         if rest == ["world", "poses"]:
             return "poses", WORLD
+        if rest == ["recorder", "report"]:
+            return "record", RECORDER
         if len(rest) == 3 and rest[:2] == ["world", "pose"] and NAME.match(rest[2]):
             return "pose", rest[2]
         if len(rest) == 3 and rest[0] == "robot" and rest[2] in ROBOT_FAMILIES and NAME.match(rest[1]):

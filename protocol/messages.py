@@ -5,6 +5,7 @@
     Decision  robot j -> all       robot/<j>/decision      u_j(k), the plan u_hat_j(.; k+1) (Algorithm step 2d),
                                                             and what j did (mode, J*, solve time, errors, ...)
     Clock     world -> all         world/clock             start, done, abort
+    RecordReport  recorder -> launcher  recorder/report    the steps the recording holds, and the steps it has no poses of
 
 Every message carries the schema version `v`, its `type`, the step `k`, the sim time `t`,
 the `sender` and `stamp_ns` (the sender's wall clock, time.time_ns(), for latency). Scalars
@@ -46,6 +47,7 @@ AVOID = ("off", "clear", "active", "relaxed")  # agents/dualmode.py
 CLOCK_PHASES = ("start", "done", "abort", "event")
 ERROR_KEYS = ("dx", "dy", "dtheta", "l", "eta")
 WORLD = "world"
+RECORDER = "recorder"
 
 
 class MessageError(ValueError):
@@ -142,7 +144,19 @@ class Clock(Message):
     plant: dict[str, int] = dataclasses.field(default_factory=dict)
 
 
-TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Pose, Poses, Decision, Clock)}
+@dataclass(frozen=True, eq=False)
+class RecordReport(Message):
+    """Recorder -> launcher, on recorder/report, once, as the recording closes (k: the last step
+    it logged): `logged` steps with the world's poses, and `missing`, the runs of steps
+    [first, last] of which it received no poses (its host cut off, say) and which the recording
+    therefore lacks; each is also an event in the recording."""
+
+    TYPE: ClassVar[str] = "record"
+    logged: int
+    missing: tuple[tuple[int, int], ...]
+
+
+TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Pose, Poses, Decision, Clock, RecordReport)}
 
 
 _CLOCK_OFFSET_NS = 0  # test double (scenario faults.clock_offset): this process's wall clock is off by this much
@@ -192,6 +206,8 @@ def encode(message: Message) -> bytes:
         body.update(phase=message.phase, steps=message.steps, late=dict(message.late), missing=dict(message.missing),
                     rejected=dict(message.rejected), lost=dict(message.lost), rejoined=dict(message.rejoined), detail=message.detail,
                     plant=dict(message.plant))
+    elif isinstance(message, RecordReport):
+        body.update(logged=message.logged, missing=[[a, b] for a, b in message.missing])
     else:
         raise TypeError(type(message))
     return msgpack.packb(body, use_bin_type=True)
@@ -292,6 +308,7 @@ _KEYS = {
     "decision": frozenset((*_COMMON, "u", "plan", "mode", "cost", "solve_ms", "status", "errors", "leader_plan", "step_ms",
                            "cpu_s", "rejected", "avoid", "clearance", "near")),
     "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "rejoined", "detail", "plant")),
+    "record": frozenset((*_COMMON, "logged", "missing")),
 }
 
 
@@ -352,7 +369,29 @@ def _clock(body: dict, subject: str, rows) -> Clock:
                  plant=_counts(body["plant"], "plant"))
 
 
-_DECODERS = {"pose": _pose, "poses": _poses, "decision": _decision, "clock": _clock}
+def _ranges(value, name: str) -> tuple[tuple[int, int], ...]:
+    if type(value) is not list or len(value) > MAX_ENTRIES:
+        raise MessageError("value", f"{name} must be a list of at most {MAX_ENTRIES} [first, last] pairs")
+    ranges = []
+    for item in value:
+        if type(item) is not list or len(item) != 2:
+            raise MessageError("shape", f"{name} entries must be [first, last]")
+        first, last = _int(item[0], name), _int(item[1], name)
+        if last < first:
+            raise MessageError("value", f"{name} entry [{first}, {last}] ends before it begins")
+        ranges.append((first, last))
+    return tuple(ranges)
+
+
+def _record(body: dict, subject: str, rows) -> RecordReport:
+    k, t, sender, stamp = _common(body)
+    if sender != RECORDER:
+        raise MessageError("sender", f"a record report from {sender!r}")
+    return RecordReport(k=k, t=t, sender=sender, stamp_ns=stamp, logged=_int(body["logged"], "logged"),
+                        missing=_ranges(body["missing"], "missing"))
+
+
+_DECODERS = {"pose": _pose, "poses": _poses, "decision": _decision, "clock": _clock, "record": _record}
 
 
 def decode(payload: bytes, *, expect: str, subject: str, rows: int | None = None) -> Message:

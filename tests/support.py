@@ -57,7 +57,11 @@ def assert_bit_identical(summary: dict, reference: dict, *, poses: bool = True) 
 
 
 def summary_of(run_dir: Path) -> dict:
-    return json.loads((run_dir / "summary.json").read_text())
+    """A run's summary. A piece of the infrastructure that hung at close after a good run does
+    not fail the run (a warning in its summary), but it fails the test that reads it."""
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert not summary.get("teardown_warnings"), f"a hang at close: {summary['teardown_warnings']}"
+    return summary
 
 
 def wait_run_info(run_dir: Path, launcher, timeout: float = 60.0) -> dict:

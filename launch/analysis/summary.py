@@ -261,6 +261,15 @@ def format_summary(summary: dict) -> str:
     if (plant := summary.get("plant")) is not None:
         events = ", ".join(f"{reason} {n}" for reason, n in sorted(plant["events"].items())) or "none"
         lines.append(f"plant {plant['kind']}: events at the boundary: {events}")
+    if (recording := summary.get("recording")) is not None:
+        if not recording["reported"]:
+            lines.append("recording: the recorder did not report what its file holds (see recorder.log)")
+        elif recording["steps_without_poses"]:
+            runs = ", ".join(f"{a}-{b}" if a != b else str(a) for a, b in recording["missing"][:10])
+            lines.append(f"recording: {recording['steps_with_poses']} steps with poses; "
+                         f"{recording['steps_without_poses']} the recorder never received ({runs})")
+    for warning in summary.get("teardown_warnings") or []:
+        lines.append(f"warning: {warning}")
     unsafe = summary.get("unsafe_pairs") or []
     lines.append("closer than the safety distance: " + ("none" if not unsafe else f"{len(unsafe)} pairs"))
     for pair in unsafe[:10]:

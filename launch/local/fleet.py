@@ -151,7 +151,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
     agents and the world; watch the run to its end. (outcome, the signal that stopped it or None)."""
     scenario, run_dir = launch.scenario, launch.run_dir
     router = supervisor.start("router", ["router", "--listen", launch.endpoint, *(["--listen", launch.listen] if launch.listen else []),
-                                         *(["--config", str(launch.router_config)] if launch.router_config else [])])
+                                         *(["--config", str(launch.router_config)] if launch.router_config else []),
+                                         *(["--ignore-stop"] if "router" in scenario.faults.ignore_stop else [])])
     if not wait_for_port(launch.port, 20.0):
         raise RuntimeError(f"the router did not open {launch.endpoint} (see {router.log_path})")
     _write_run_info(launch)
@@ -192,6 +193,7 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
             stopped = _stopping(stop)
         finally:
             _teardown(supervisor, router=False)  # on any outcome or stop, before this session closes
+            bus.pump(0.1)  # the recorder's report, put as it closed its file
             for remote_host in hosts.values():
                 remote_host.close()
     return outcome, stopped
@@ -214,13 +216,21 @@ def _report(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch
     """Print the failed children, write the summary and the trace; the exit code of `fleet run`."""
     scenario = launch.scenario
     failures = supervisor.failed()
+    # the run's outcome is the run's: infrastructure that hangs at close after "done" is a warning
+    hung = [c for c in failures if outcome == "done" and not stopped and c.name in INFRASTRUCTURE and c.killed]
+    failures = [c for c in failures if c not in hung]
     for child in failures:
         where = f" on host {child.host}" if child.host else ""
         print(f"{child.name} (pid {child.pid}{where}) ended with {child.describe_exit()}; log: {child.log_path}", file=sys.stderr)
+    warnings = [f"{c.name} (pid {c.pid}) did not close within {c.stop_s or 0:.1f} s of its stop after the run was done: "
+                f"{c.describe_exit()}; its threads at the kill: {c.log_path}" for c in hung]
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     summary = None
     if bus.clock is not None:
         summary = fleet_summary(scenario, bus, supervisor, watch, mode=launch.mode, run_id=launch.run_id,
                                 outcome=f"stopped by {stopped}" if stopped else outcome)
+        summary["teardown_warnings"] = warnings
         if launch.placement:
             summary["hosts"] = hosts_summary(scenario, bus, hosts, started_at)
         launch.summary_path.write_text(json.dumps(summary, indent=2, default=json_default) + "\n")
@@ -235,6 +245,9 @@ def _report(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch
         return 130 if stopped == "SIGINT" else 143
     ok = outcome == "done" and not failures and summary is not None and summary["complete"]
     return 0 if ok else 1
+
+
+INFRASTRUCTURE = ("router", "spawner")  # carry the run, produce nothing of it: a hang of theirs at close is not the run's
 
 
 def _run_id(scenario: Scenario) -> str:

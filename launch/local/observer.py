@@ -41,10 +41,11 @@ class BusRecord:
         self.started_at = self.finished_at = None
         self.rejections = Rejections(log)
         self.tap = Tap(self.rejections)
+        self.record_report = None  # the recorder's RecordReport, once it has closed its file
         self.rows = {"poses": N, **{rid: scenario.plan_length(rid) for rid in self.ids}}
 
     def subscribe(self, session) -> None:
-        for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
+        for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions, self.keys.record_report):
             self.tap.subscribe(session, key)
 
     def pump(self, wait: float) -> None:
@@ -61,6 +62,9 @@ class BusRecord:
             return
         family, subject, message = observed
         K = self.scenario.steps
+        if family == "record":
+            self.record_report = message
+            return
         if family == "clock":
             self.plant_counts = dict(message.plant)  # the newest: an event's, if the run is stopped before "done"
         if family == "clock" and message.phase == "event":

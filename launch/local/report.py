@@ -36,6 +36,7 @@ def fleet_summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: Watch
         summary["plant"] = {"kind": scenario.plant.kind, "events": dict(bus.plant_counts),
                             "event_log": [{"step": k, "what": what} for k, what in bus.events[:200]]}
     summary["processes"] = supervisor.resources()
+    summary["recording"] = _recording(bus.record_report)
     for rid, marks in bus.cpu_s.items():
         robot = summary["robots"][rid]
         if len(marks) == 2 and marks[1][0] > marks[0][0]:
@@ -47,6 +48,14 @@ def fleet_summary(scenario, bus: BusRecord, supervisor: Supervisor, watch: Watch
             robot["leader_input_runs"] = _runs(sources)
         robot["missing_telemetry"] = sum(1 for row in bus.modes[:ran] if row[bus.ids.index(rid)] == "missing")
     return summary
+
+
+def _recording(report) -> dict:
+    """What the recorder says its file holds: the steps with poses, and those it never received."""
+    if report is None:
+        return {"reported": False}
+    return {"reported": True, "steps_with_poses": report.logged, "steps_without_poses": sum(b - a + 1 for a, b in report.missing),
+            "missing": [[a, b] for a, b in report.missing]}
 
 
 def _runs(values: list[str]) -> list[list]:

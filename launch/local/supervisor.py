@@ -136,6 +136,8 @@ class Child:
     host: str | None = None  # runs on this host (launch/hosts/remote.py), None: here
     unreported: bool = False  # its host was unreachable when the run ended: how it ended is not known
     rss_mb: list[tuple[float, float]] = field(default_factory=list)  # (monotonic s, resident MB) samples
+    stop_sent: float | None = None  # monotonic s at which the supervisor asked it to stop
+    stop_s: float | None = None  # from that to its exit being seen (s)
 
     @property
     def failed(self) -> bool:
@@ -210,6 +212,12 @@ class Supervisor:
         """Reap the child if it has exited (keeping its rusage); its return code or None."""
         if child.returncode is not None:
             return child.returncode
+        code = self._reap(child)
+        if code is not None and child.stop_sent is not None:
+            child.stop_s = time.monotonic() - child.stop_sent
+        return code
+
+    def _reap(self, child: Child) -> int | None:
         if child.host is not None:
             remote = self.hosts[child.host]
             remote.poll()
@@ -264,7 +272,7 @@ class Supervisor:
         for host in sorted({c.host for c in remote}):
             mine = [c for c in remote if c.host == host]
             for child in mine:
-                child.stop_requested = True
+                child.stop_requested, child.stop_sent = True, time.monotonic()
             self.hosts[host].stop([c.pid for c in mine], grace)
             for child in mine:
                 if self.poll(child) is None and not self.hosts[host].reachable:
@@ -272,7 +280,7 @@ class Supervisor:
         children = [c for c in children if c.host is None]
         for child in children:
             if self.poll(child) is None:
-                child.stop_requested = True
+                child.stop_requested, child.stop_sent = True, time.monotonic()
                 try:
                     if child is self._spawner_child:
                         self.spawner.process.stdin.close()
@@ -284,6 +292,7 @@ class Supervisor:
             for child in children:
                 if self.poll(child) is None:
                     child.killed = True
+                    _record_stack(child)
                     try:
                         os.kill(child.pid, signal.SIGKILL)
                     except ProcessLookupError:
@@ -306,7 +315,36 @@ class Supervisor:
         first, after `warm_up` seconds (or halfway, in a shorter run), last, and their growth."""
         return {c.name: {"pid": c.pid, "host": c.host, "exit": c.describe_exit(), "cpu_s": c.cpu_s, "maxrss_mb": c.maxrss_mb,
                          "rss_mb": _memory(c.rss_mb, warm_up), "killed_after_grace": c.killed, "restarted": c.replaced,
-                         "stopped_by_launcher": c.stop_requested, "failed": c.failed} for c in self.children}
+                         "stopped_by_launcher": c.stop_requested,
+                         "stop_s": None if c.stop_s is None else round(c.stop_s, 3), "failed": c.failed} for c in self.children}
+
+
+def _record_stack(child: Child) -> None:
+    """Before a child that ignored its stop is SIGKILLed: where each of its threads is, appended
+    to its log, so that a hang at close leaves its cause behind. Every thread's state, kernel wait
+    channel and system call from /proc, then py-spy's Python and native stacks where py-spy can
+    attach (it needs ptrace: root, or ptrace_scope 0)."""
+    lines = [f"=== pid {child.pid} still running {time.monotonic() - (child.stop_sent or 0):.2f} s after its stop: its threads ==="]
+    for task in sorted(Path(f"/proc/{child.pid}/task").glob("*"), key=lambda t: int(t.name)):
+        def read(name: str) -> str:
+            try:
+                return (task / name).read_text().strip()
+            except OSError:
+                return "?"
+        state = read("stat").rsplit(")", 1)[-1].split()[:1]
+        lines.append(f"  tid {task.name} {read('comm')!r} state {''.join(state)} wchan {read('wchan')} syscall {read('syscall').split(' ')[0]}")
+    spy = Path(sys.executable).with_name("py-spy")
+    if spy.exists():
+        try:
+            dump = subprocess.run([str(spy), "dump", "--native", "--pid", str(child.pid)], capture_output=True, text=True, timeout=10)
+            lines += ["=== py-spy dump --native ===", dump.stdout.rstrip(), dump.stderr.rstrip()]
+        except (OSError, subprocess.TimeoutExpired) as error:
+            lines.append(f"=== py-spy dump failed: {error} ===")
+    try:
+        with open(child.log_path, "a") as log:
+            log.write("\n".join(lines) + "\n")
+    except OSError:
+        pass
 
 
 def _memory(samples: list[tuple[float, float]], warm_up: float) -> dict | None:

@@ -7,7 +7,8 @@ router configuration with user-password authentication and access control, deny 
     everyone           may subscribe to the run's keys (data and liveliness) and receive them
     world              may put on fleet/<run>/world/** and declare its own liveliness token
     robot-<j>          may put on fleet/<run>/robot/<j>/** and declare only its own token
-    recorder           may declare its own token (so the world can wait for it); no puts
+    recorder           may declare its own token (so the world can wait for it) and put its report
+                       (fleet/<run>/recorder/**: what the recording holds and misses)
     launcher, observer may only subscribe
 
 Everything is written into <run dir>/security/ with mode 0600: the password dictionary, the
@@ -65,7 +66,7 @@ def rights(run: str, piece: str) -> list[tuple[str, str]]:
     if piece == "world":
         return [("put", f"{prefix}/world/**"), ("liveliness_token", f"{prefix}/alive/world/**")]
     if piece == "recorder":
-        return [("liveliness_token", f"{prefix}/alive/recorder/**")]
+        return [("put", f"{prefix}/recorder/**"), ("liveliness_token", f"{prefix}/alive/recorder/**")]
     if piece in ("launcher", "observer"):
         return []
     return [("put", f"{prefix}/robot/{piece}/**"), ("liveliness_token", f"{prefix}/alive/robot/{piece}/**")]

@@ -85,7 +85,7 @@ class Faults:
     seed: int = 0
     links: tuple[tuple[str, Link], ...] = ()  # (family, Link)
     stalls: tuple[Stall, ...] = ()
-    ignore_stop: tuple[str, ...] = ()  # test double: these robots' processes ignore SIGINT and SIGTERM and never exit
+    ignore_stop: tuple[str, ...] = ()  # test double: these robots' processes (or "router") ignore SIGINT and SIGTERM and never exit
     clock_offsets: tuple[tuple[str, float], ...] = ()  # test double: (piece, s) this piece's stamps are off by (a host's clock)
 
     def clock_offset(self, piece: str) -> float:

@@ -129,8 +129,8 @@ def _faults(raw: Any, ids: set[str]) -> Faults:
             raise ScenarioError(where, f"unknown robot {robot!r}")
         stalls.append(Stall(robot=robot, step=as_integer(step, f"{where}[1]"), seconds=positive(as_number(seconds, f"{where}[2]"), f"{where}[2]")))
     ignore = table.get("ignore_stop", [])
-    if not isinstance(ignore, list) or any(r not in ids for r in ignore):
-        raise ScenarioError("faults.ignore_stop", f"must be a list of robot ids, got {ignore!r}")
+    if not isinstance(ignore, list) or any(r not in ids and r != "router" for r in ignore):
+        raise ScenarioError("faults.ignore_stop", f"must be a list of robot ids (or \"router\"), got {ignore!r}")
     offsets = []
     for piece, seconds in as_table(table.get("clock_offset", {}), "faults.clock_offset").items():
         if piece not in ids and piece != "world":

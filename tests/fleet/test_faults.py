@@ -21,6 +21,7 @@ from tests.fleet.support import (
     assert_none_left,
     assert_recording_closed,
     read_recording,
+    run_fleet,
     session_as,
     start_fleet,
     summary_of,
@@ -233,7 +234,23 @@ def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_period(tmp_path)
     processes = fleet.summary["processes"]
     assert processes["agent-3"]["killed_after_grace"] and processes["agent-3"]["exit"] == "killed by SIGKILL"
     assert not processes["agent-2"]["killed_after_grace"]
+    assert processes["agent-2"]["stop_s"] < 1.5 <= processes["agent-3"]["stop_s"]
+    log = (tmp_path / "agent-3.log").read_text()  # where it was when it was killed
+    assert "still running" in log and "its threads" in log and "_agent (launch/pieces.py" in log
     assert_recording_closed(tmp_path)
+
+
+def test_a_router_that_hangs_at_close_after_a_good_run_is_a_warning_not_a_failure(tmp_path):
+    result = run_fleet(tmp_path, "paper-c-chain5", "--set", "scenario.duration=4.0", "--set", "faults.ignore_stop=['router']")
+    assert result.returncode == 0, result.stderr[-2000:]  # the run was good: its outcome is the run's
+    assert "warning: router (pid" in result.stderr and "did not close within" in result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    router = summary["processes"]["router"]
+    assert router["killed_after_grace"] and router["exit"] == "killed by SIGKILL" and router["failed"]
+    assert len(summary["teardown_warnings"]) == 1 and summary["teardown_warnings"][0].startswith("router (pid")
+    assert "its threads ===" in (tmp_path / "router.log").read_text()  # where it hung, for whoever looks
+    with pytest.raises(AssertionError, match="a hang at close"):  # ... and still fails a test that reads the summary
+        summary_of(tmp_path)
 
 
 def test_ten_percent_of_plans_dropped_in_real_time_still_converges(tmp_path):

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from launch.hosts.simulated import SimulatedHosts, available
-from tests.support import FLEET, ROOT, wait_run_info
+from tests.support import FLEET, ROOT, summary_of, wait_run_info
 
 
 def need_namespaces() -> None:
@@ -83,7 +83,7 @@ class HostedFleet:
 
     @property
     def summary(self) -> dict:
-        return json.loads((self.run_dir / "summary.json").read_text())
+        return summary_of(self.run_dir)
 
     @property
     def timing(self) -> dict:

@@ -139,6 +139,29 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
     assert any(e.startswith("robot 3 back (instance B-") for e in events), events
 
 
+def test_a_recorder_cut_off_for_a_while_names_the_steps_its_recording_lacks(tmp_path):
+    with HostedFleet(tmp_path, CHAIN, {"B": "recorder", "C": "4,5"}, *REALTIME, "--set", "scenario.duration=9.0") as fleet:
+        started = fleet.wait_started()
+        time.sleep(3.0)
+        cut_at = time.time() - started
+        fleet.net.cut("B")
+        time.sleep(1.5)
+        fleet.net.restore("B")
+        rc = fleet.finish()
+    fleet.assert_clean()
+    assert rc == 0, fleet.err[-3000:]  # the run did not need its recorder during the cut
+    recording = fleet.summary["recording"]
+    assert recording["reported"] and recording["steps_without_poses"] > 0, recording
+    assert recording["steps_with_poses"] + recording["steps_without_poses"] == 91, recording  # steps 0..90, each one or the other
+    for first, last in recording["missing"]:  # the steps it lacks are those of the cut (give or take the link's buffers)
+        assert cut_at - 1.0 < first * 0.1 and last * 0.1 < cut_at + 1.5 + 2.0, (cut_at, recording["missing"])
+    runs = ", ".join(f"{a}-{b}" if a != b else str(a) for a, b in recording["missing"])
+    assert f"never received ({runs})" in fleet.out
+    events = read_events(next(fleet.work("B").glob("*/run.rrd")))
+    named = [e for e in events if e.startswith("no poses of step")]
+    assert len(named) == len(recording["missing"]), events
+
+
 def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_reported_as_not_rejoining(tmp_path):
     # 25 s: the run ends 5 s after the root's first turn, on its straight (mid-turn a follower of
     # the slot-tracking law sits 1.7 off its slot, docs/paper.md)

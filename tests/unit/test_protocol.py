@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from protocol.keys import Keys
-from protocol.messages import MAX_PAYLOAD, Clock, Decision, MessageError, Pose, Poses, decode, encode, now_ns
+from protocol.messages import MAX_PAYLOAD, Clock, Decision, MessageError, Pose, Poses, RecordReport, decode, encode, now_ns
 
 ERRORS = {"dx": 0.1, "dy": -0.2, "dtheta": 0.01, "l": 0.3, "eta": -0.02}
 PLAN = np.array([(30.0 + m, 0.1 * m) for m in range(6)])
@@ -25,6 +25,8 @@ SAMPLES = {  # (message, key subject, rows)
                           rejected={"msgpack": 2}), "2", 6),
     "clock": (Clock(k=0, t=0.0, sender="world", stamp_ns=now_ns(), phase="start", steps=300, late={}, missing={}, rejected={},
                     lost={}, rejoined={}, detail=""), "world", None),
+    "record": (RecordReport(k=300, t=30.0, sender="recorder", stamp_ns=now_ns(), logged=292, missing=((32, 37), (40, 41))),
+               "recorder", None),
 }
 
 
@@ -89,6 +91,10 @@ def test_rejections_by_reason():
     assert _reason(pack({**good, "mode": "cruise"})) == "value"
     assert _reason(pack({**good, "errors": {**ERRORS, "dz": 0.0}})) == "value"
     assert _reason(msgpack.packb({**good, "t": msgpack.ExtType(1, b"x")})) == "value"
+    record = _body("record")
+    for bad, reason in ((["32-37"], "shape"), ([[37, 32]], "value"), ([[1, 2, 3]], "shape"), ({"32": 37}, "value")):
+        assert _reason(pack({**record, "missing": bad}), family="record", subject="recorder", rows=None) == reason, bad
+    assert _reason(pack({**record, "sender": "world"}), family="record", subject="recorder", rows=None) == "sender"
     poses = _body("poses")
     assert _reason(pack({**poses, "poses": poses["poses"][:-8]}), family="poses", subject="world", rows=5) == "shape"
     assert _reason(pack({**poses, "cmd_latency_ms": {"1": float("inf")}}), family="poses", subject="world", rows=5) == "finite"
@@ -110,6 +116,7 @@ def test_keys():
     assert keys.parse("fleet/run-1/world/pose/7") == ("pose", "7")
     assert keys.parse("fleet/run-1/world/poses") == ("poses", "world")
     assert keys.parse("fleet/run-1/world/clock") == ("clock", "world")
+    assert keys.parse(keys.record_report) == ("record", "recorder")
     assert keys.parse("fleet/run-2/robot/2/decision") is None  # another run
     assert keys.parse("fleet/run-1/robot/2/secret") is None
     assert keys.parse_alive("fleet/run-1/alive/robot/2/abc123") == ("robot", "2", "abc123")

@@ -5,6 +5,10 @@ Steps are logged in order, each once all of it is in (the world's Poses of step 
 robot's Decision of step k, and the Poses of step k+1, which carry the latency of step k's
 commands), or once the poses of step k + LAG are in (something was lost: it is logged as it
 is). The recorder reads the bus in batches every TICK, off the fleet's critical path.
+
+Steps of which no poses arrived (its host cut off, the bus dropping them) cannot be logged; the
+recorder says so: each run of them is an event in the recording ("no poses of steps a-b"),
+and as the file closes it puts a RecordReport (protocol/messages.py) for the run's summary.
 """
 
 from __future__ import annotations
@@ -16,8 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.bus import APPEARED, Inbox, Rejections, Tap, decode_observed
-from protocol.keys import Keys
+from protocol.keys import RECORDER, Keys
 from protocol.lifecycle import StopFlag, instance_id, settle_memory
+from protocol.messages import RecordReport, encode, now_ns
 from protocol.scenario import Scenario
 from world.recording.writer import Recording
 
@@ -43,10 +48,13 @@ class Recorder:
         self.rejections = Rejections(log)
         self.tap = Tap(self.rejections)
         self.steps: dict[int, Step] = {}
-        self.logged = -1  # last step logged
+        self.logged = -1  # last step logged (or passed over: nothing of it came)
+        self.with_poses = 0  # steps logged with the world's poses
+        self.missing: list[list[int]] = []  # runs [first, last] of steps of which no poses came
         self.finished: str | None = None
         self.rows = {"poses": len(self.ids), **{rid: scenario.plan_length(rid) for rid in self.ids}}
         self.recording: Recording | None = None
+        self._said_last = True  # the last run of missing steps has its event
         self.newest = 0  # the newest step whose poses came in
         self.tokens = Inbox(self.rejections)  # the robots' liveliness changes
         self._instances: dict[str, set[str]] = {}
@@ -87,9 +95,39 @@ class Recorder:
             if not (final or complete or (later is not None and later.poses is not None)):
                 return
             self.steps.pop(k)
+            self._passed_over(self.logged + 1, k - 1)
             if step.poses is not None:
+                if not self._said_last:
+                    self._say_missing()
                 self.recording.add(k, step.stamp_ns, step.poses, [step.decisions.get(rid) for rid in self.ids], step.latency_ms)
+                self.with_poses += 1
+            else:
+                self._passed_over(k, k)
             self.logged = k
+        if final and self.finished == "done":
+            self._passed_over(self.logged + 1, self.scenario.steps)  # the run's end never came
+            self.logged = max(self.logged, self.scenario.steps)
+
+    def _passed_over(self, first: int, last: int) -> None:
+        """Steps first..last are done with and no poses of them came: note them, one event per run
+        of such steps (the run grows while it lasts; its event is logged when a step with poses
+        follows, or at the close)."""
+        if last < first:
+            return
+        if self.missing and self.missing[-1][1] == first - 1 and not self._said_last:
+            self.missing[-1][1] = last
+        else:
+            if self.missing and not self._said_last:
+                self._say_missing()
+            self.missing.append([first, last])
+            self._said_last = False
+
+    def _say_missing(self) -> None:
+        first, last = self.missing[-1]
+        self._said_last = True
+        what = f"step {first}" if first == last else f"steps {first}-{last} ({last - first + 1} steps)"
+        self.recording.event(f"no poses of {what}: the recorder did not receive them (its host cut off, or the bus "
+                             f"dropped them), so the recording lacks them", level="WARN", t=first * self.scenario.dt)
 
     # ------------------------------------------------------------ run
     def run(self) -> str:
@@ -183,10 +221,25 @@ class Recorder:
         self._losses(final=True)
         try:
             self._flush_ready(final=True)
+            if not self._said_last:
+                self._say_missing()
             if self.rejections.nonzero():
                 self.recording.event(f"rejected messages: {self.rejections.nonzero()}", level="WARN")
         finally:
             flushed = time.monotonic()
             self.recording.close()
-        self.log.info("recording closed: last step %d, %d pending steps logged in %.0f ms, file closed in %.0f ms",
-                      self.logged, pending, (flushed - began) * 1e3, (time.monotonic() - flushed) * 1e3)
+        missed = sum(b - a + 1 for a, b in self.missing)
+        self.log.info("recording closed: last step %d, %d pending steps logged in %.0f ms, file closed in %.0f ms; "
+                      "%d steps with poses, %d without%s", self.logged, pending, (flushed - began) * 1e3,
+                      (time.monotonic() - flushed) * 1e3, self.with_poses, missed,
+                      f" ({', '.join(f'{a}-{b}' for a, b in self.missing)})" if missed else "")
+        self._report()
+
+    def _report(self) -> None:
+        """Tell the launcher what the recording holds (a stop may find the session gone: logged only)."""
+        report = RecordReport(k=max(self.logged, 0), t=max(self.logged, 0) * self.scenario.dt, sender=RECORDER, stamp_ns=now_ns(),
+                              logged=self.with_poses, missing=tuple((a, b) for a, b in self.missing))
+        try:
+            self.session.put(self.keys.record_report, encode(report))
+        except Exception as error:  # zenoh raises its own ZError once the session is closing
+            self.log.warning("could not put the record report: %s", error)
