@@ -149,11 +149,13 @@ class RecordReport(Message):
     """Recorder -> launcher, on recorder/report, once, as the recording closes (k: the last step
     it logged): `logged` steps with the world's poses, and `missing`, the runs of steps
     [first, last] of which it received no poses (its host cut off, say) and which the recording
-    therefore lacks; each is also an event in the recording."""
+    therefore lacks; each is also an event in the recording. parts: the files it wrote
+    ([recording] part_minutes)."""
 
     TYPE: ClassVar[str] = "record"
     logged: int
     missing: tuple[tuple[int, int], ...]
+    parts: int = 1
 
 
 TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (Pose, Poses, Decision, Clock, RecordReport)}
@@ -207,7 +209,7 @@ def encode(message: Message) -> bytes:
                     rejected=dict(message.rejected), lost=dict(message.lost), rejoined=dict(message.rejoined), detail=message.detail,
                     plant=dict(message.plant))
     elif isinstance(message, RecordReport):
-        body.update(logged=message.logged, missing=[[a, b] for a, b in message.missing])
+        body.update(logged=message.logged, missing=[[a, b] for a, b in message.missing], parts=message.parts)
     else:
         raise TypeError(type(message))
     return msgpack.packb(body, use_bin_type=True)
@@ -308,7 +310,7 @@ _KEYS = {
     "decision": frozenset((*_COMMON, "u", "plan", "mode", "cost", "solve_ms", "status", "errors", "leader_plan", "step_ms",
                            "cpu_s", "rejected", "avoid", "clearance", "near")),
     "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "rejoined", "detail", "plant")),
-    "record": frozenset((*_COMMON, "logged", "missing")),
+    "record": frozenset((*_COMMON, "logged", "missing", "parts")),
 }
 
 
@@ -388,7 +390,7 @@ def _record(body: dict, subject: str, rows) -> RecordReport:
     if sender != RECORDER:
         raise MessageError("sender", f"a record report from {sender!r}")
     return RecordReport(k=k, t=t, sender=sender, stamp_ns=stamp, logged=_int(body["logged"], "logged"),
-                        missing=_ranges(body["missing"], "missing"))
+                        missing=_ranges(body["missing"], "missing"), parts=_int(body["parts"], "parts", 1))
 
 
 _DECODERS = {"pose": _pose, "poses": _poses, "decision": _decision, "clock": _clock, "record": _record}

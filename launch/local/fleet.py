@@ -240,7 +240,9 @@ def _report(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch
             print(format_hosts(summary["hosts"]))
         recorder_host = scenario.host_of("recorder")
         where = launch.record if recorder_host is None else f"on host {recorder_host}, {hosts[recorder_host].directory}/run.rrd"
-        print(f"summary: {launch.summary_path}\nrecording: {where}")
+        parts = summary["recording"].get("parts", 1)
+        more = f" and {parts - 1} more parts beside it (run.part1.rrd ...; `rerun run*.rrd` opens them as one)" if parts > 1 else ""
+        print(f"summary: {launch.summary_path}\nrecording: {where}{more}")
     if stopped:
         return 130 if stopped == "SIGINT" else 143
     ok = outcome == "done" and not failures and summary is not None and summary["complete"]

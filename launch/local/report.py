@@ -55,7 +55,7 @@ def _recording(report) -> dict:
     if report is None:
         return {"reported": False}
     return {"reported": True, "steps_with_poses": report.logged, "steps_without_poses": sum(b - a + 1 for a, b in report.missing),
-            "missing": [[a, b] for a, b in report.missing]}
+            "missing": [[a, b] for a, b in report.missing], "parts": report.parts}
 
 
 def _runs(values: list[str]) -> list[list]:

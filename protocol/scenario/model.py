@@ -103,6 +103,21 @@ class Supervision:
     rejoin_within: float = 5.0  # s: real time, how long an agent that lost sight of the world waits for it to come back
 
 
+@dataclass(frozen=True)
+class RecordingConfig:
+    """[recording]: the run's Rerun recording. part_minutes: a new file every this many minutes of
+    sim time (run.rrd, then run.part1.rrd, ...; 0: one file). Each part opens on its own and all
+    of them open as one recording (one recording id). Why: the rerun SDK keeps an index of every
+    chunk written to a file until the file is closed (for its footer), so a recorder's memory
+    grows with the length of its file, and only a new file returns it (docs/recording.md)."""
+
+    part_minutes: float = 30.0
+
+    def part_steps(self, dt: float) -> int | None:
+        """Steps per part, or None for one file."""
+        return None if self.part_minutes == 0 else max(1, round(self.part_minutes * 60.0 / dt))
+
+
 PLANT_KINDS = ("simulated", "ros2")
 TWISTS = ("Twist", "TwistStamped")
 
@@ -180,6 +195,7 @@ class Scenario:
     graph: FormationGraph
     faults: Faults = Faults()
     supervision: Supervision = Supervision()
+    recording: RecordingConfig = RecordingConfig()
     placement: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (host, pieces): where `fleet run` starts them
     obstacles: tuple[Obstacle, ...] = ()
     plant: Plant = Plant()

@@ -13,6 +13,7 @@ Layout (docs/scenarios.md has the full reference):
                        and optional limits / mpc / robust / sbc / tracking / safety tables overriding the defaults
     [[obstacles]]      center, radius
     [plant]            kind = "simulated" | "ros2", and a ROS 2 plant's names, frames, scale, time-outs (plant.py)
+    [recording]        part_minutes: a new recording file every so many minutes of sim time (0: one file)
 
 Unknown keys, wrong types and out-of-range values raise `ScenarioError`, whose message
 starts with the dotted name of the offending field. `--set path=value` overrides are applied
@@ -44,6 +45,7 @@ from protocol.scenario.model import (
     Faults,
     Link,
     Obstacle,
+    RecordingConfig,
     RobotConfig,
     Scenario,
     Stall,
@@ -56,7 +58,7 @@ from protocol.scenario.robots import ROOT_CONTROLLERS, SECTION_KEYS, robot_confi
 
 def parse(raw: dict) -> Scenario:
     """Validate raw TOML tables into a Scenario."""
-    check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement", "obstacles", "plant"), "")
+    check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement", "obstacles", "plant", "recording"), "")
     head = as_table(require(raw, "scenario", "scenario"), "scenario")
     check_keys(head, ("name", "description", "dt", "duration"), "scenario")
     name = as_string(require(head, "name", "scenario.name"), "scenario.name")
@@ -88,7 +90,7 @@ def parse(raw: dict) -> Scenario:
     scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph,
                         faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})),
                         placement=parse_placement(raw.get("placement", {}), ids), obstacles=_obstacles(raw.get("obstacles", [])),
-                        plant=parse_plant(raw.get("plant", {}), [r.id for r in robots]))
+                        plant=parse_plant(raw.get("plant", {}), [r.id for r in robots]), recording=_recording(raw.get("recording", {})))
     check_ranges(scenario, robots_raw)
     for r in robots:
         if r.leader is not None and r.mpc is not None:
@@ -189,6 +191,15 @@ def _supervision(raw: Any) -> Supervision:
     if rejoin < 0:
         raise ScenarioError("supervision.rejoin_within", f"must be >= 0 seconds, got {rejoin}")
     return Supervision(restart=restart, max_restarts=max_restarts, window=window, rejoin_within=rejoin)
+
+
+def _recording(raw: Any) -> RecordingConfig:
+    table = as_table(raw, "recording")
+    check_keys(table, ("part_minutes",), "recording")
+    minutes = as_number(table.get("part_minutes", RecordingConfig.part_minutes), "recording.part_minutes")
+    if minutes < 0:
+        raise ScenarioError("recording.part_minutes", f"must be >= 0 (0: one file), got {minutes}")
+    return RecordingConfig(part_minutes=minutes)
 
 
 def robot_by_id(robots, rid: str) -> RobotConfig:

@@ -55,6 +55,8 @@ class Recorder:
         self.rows = {"poses": len(self.ids), **{rid: scenario.plan_length(rid) for rid in self.ids}}
         self.recording: Recording | None = None
         self._said_last = True  # the last run of missing steps has its event
+        self.part_steps = scenario.recording.part_steps(scenario.dt)
+        self.next_part_at = self.part_steps or 0
         self.newest = 0  # the newest step whose poses came in
         self.tokens = Inbox(self.rejections)  # the robots' liveliness changes
         self._instances: dict[str, set[str]] = {}
@@ -95,6 +97,9 @@ class Recorder:
             if not (final or complete or (later is not None and later.poses is not None)):
                 return
             self.steps.pop(k)
+            if self.part_steps and self.next_part_at <= k < self.scenario.steps:  # a new file frees the old one's index (writer.py)
+                self.next_part_at = (k // self.part_steps + 1) * self.part_steps
+                self.log.info("recording part %d from step %d: %s", len(self.recording.parts), k, self.recording.next_part(k))
             self._passed_over(self.logged + 1, k - 1)
             if step.poses is not None:
                 if not self._said_last:
@@ -238,7 +243,8 @@ class Recorder:
     def _report(self) -> None:
         """Tell the launcher what the recording holds (a stop may find the session gone: logged only)."""
         report = RecordReport(k=max(self.logged, 0), t=max(self.logged, 0) * self.scenario.dt, sender=RECORDER, stamp_ns=now_ns(),
-                              logged=self.with_poses, missing=tuple((a, b) for a, b in self.missing))
+                              logged=self.with_poses, missing=tuple((a, b) for a, b in self.missing),
+                              parts=len(self.recording.parts))
         try:
             self.session.put(self.keys.record_report, encode(report))
         except Exception as error:  # zenoh raises its own ZError once the session is closing

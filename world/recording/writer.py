@@ -21,6 +21,12 @@ once; robots in the scenario's order):
                   rejected messages, the end; on the sim_time timeline
 Timelines: sim_time (the step's t; the blueprint opens on it) and wall_time.
 
+Parts: a long run is written as several files ([recording] part_minutes: run.rrd, then
+run.part1.rrd, ...), each with the blueprint and the static entities, so each opens alone, and
+all with one recording id, so `rerun run*.rrd` shows them as one recording. The SDK holds an
+index of every chunk of a file until that file is closed (for its footer; ~4 KB of native
+memory per chunk here): a new part is what returns it (docs/recording.md, measured).
+
 Cost (measured, docs/performance.md): one rr.log per entity and step costs 25-850 us from
 Python; columns with numpy partition lengths cost ~20 us per entity and step. Memory: every
 chunk written adds an entry to the index that rerun keeps for the file's footer (~1-2 KB), so
@@ -123,6 +129,7 @@ class Recording:
 
     def __init__(self, scenario: Scenario, path: str, recording_id: str):
         self.scenario = scenario
+        self.path, self.parts = path, [path]
         self.ids = tuple(r.id for r in scenario.robots)
         self.index = {rid: n for n, rid in enumerate(self.ids)}
         robots = scenario.robots
@@ -187,6 +194,21 @@ class Recording:
         if routes:  # a waypoint root's path, thin, in its colour
             rr.log("map/routes", rr.LineStrips2D([points for _, points in routes], colors=[self.colours[n] for n, _ in routes],
                                                  radii=0.2 * self.unit, labels=[f"route of {self.ids[n]}" for n, _ in routes]), static=True)
+
+    def next_part(self, k: int) -> str:
+        """Close the current file (what is held goes out first) and go on in the next part, which
+        starts at step k; its path."""
+        self.flush()
+        stem, dot, suffix = self.path.rpartition(".")
+        path = f"{stem}.part{len(self.parts)}.{suffix}" if dot else f"{self.path}.part{len(self.parts)}"
+        self.event(f"the recording goes on in {path.rsplit('/', 1)[-1]} from step {k}", t=self._last_t)
+        self.flush()
+        rr.save(path, default_blueprint=blueprint(self.scenario))  # replaces the file sink: the old file gets its footer
+        self.parts.append(path)
+        self._log_static()
+        self.event(f"part {len(self.parts) - 1} of the recording: steps from {k} (the earlier ones in "
+                   f"{self.parts[-2].rsplit('/', 1)[-1]})", t=k * self.scenario.dt)
+        return path
 
     def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """An event at sim time t (default: the newest step added), written with the next batch."""
