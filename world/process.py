@@ -44,6 +44,8 @@ from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, 
 from protocol.scenario import Scenario
 from world.plant import SimulatedPlant
 
+PHASES = ("measure", "publish", "commands", "apply")  # of a world step, for its CPU per phase (timing.json)
+
 
 class WorldAbort(RuntimeError):
     pass
@@ -93,6 +95,7 @@ class World:
         # wait ns, the machine's steal ms (cumulative)
         self.trace = np.zeros((scenario.steps, 6), dtype=np.int64)
         self.steal = np.zeros(scenario.steps)
+        self.phase_cpu = np.zeros((scenario.steps, len(PHASES)), dtype=np.int64)  # ns of this thread's CPU per phase of a step
         self.gc = GcWatch()
         self.ready_ns = self.start_ns = 0  # monotonic: every participant up; step 0 published
         self._probe = SchedProbe()
@@ -269,10 +272,13 @@ class World:
         self.start_ns = time.monotonic_ns()
         for k in range(K):
             self.k = k
+            c0 = time.thread_time_ns()
             poses, fresh = self.plant.measure(k)
             for detail in self.plant.drain_events():
                 self.event(k, detail)
+            c1 = time.thread_time_ns()
             self._publish_poses(k, poses, applied, fresh)
+            c2 = time.thread_time_ns()
             out_mono, out_wall = time.monotonic_ns(), time.time_ns()
             cpu, wait, steal = self._probe.read()
             deadline_ns = 0
@@ -286,6 +292,7 @@ class World:
             else:
                 inputs = self._wait_realtime(k, held, start + (k + 1) * dt / self.rtf, fresh)
                 deadline_ns = self._deadline_ns
+            c3 = time.thread_time_ns()
             arrivals = [t for _, t, _ in self._cmds.get(k, {}).values()]
             self.trace[k] = (out_mono, out_wall, max(arrivals, default=0), deadline_ns, cpu, wait)
             self.steal[k] = steal
@@ -296,6 +303,7 @@ class World:
             # sender's stamp is its own host's clock: never compared with ours)
             self._latency_ms = {rid: (recv - out_wall) / 1e6 for rid, (_, recv, _) in self._cmds.pop(k, {}).items()}
             self.plant.apply(k, inputs)
+            self.phase_cpu[k] = (c1 - c0, c2 - c1, c3 - c2, time.thread_time_ns() - c3)
         self.k = K
         poses, fresh = self.plant.measure(K)
         self._publish_poses(K, poses, applied, fresh)  # the robots end on it: from here a vanishing token is no loss
@@ -312,6 +320,8 @@ class World:
         lag_ms         real time: how late the poses went out against the wall-clock schedule
         world_cpu_ms, world_wait_ms, steal_ms: over the step, the world's main thread on a CPU
                        and waiting for one, and the CPU time the host took from this machine
+        phase_cpu_ms   the main thread's CPU in each phase of step k (PHASES): measuring the plant,
+                       publishing the poses, waiting for and reading the commands, applying them
         ready_ns, start_ns: monotonic times every participant was up and step 0 went out."""
         period_ns = int(self.scenario.dt / self.rtf * 1e9)
         n = int((self.trace[:, 0] > 0).sum())  # steps run
@@ -328,6 +338,7 @@ class World:
             "slack_ms": [round((d - b) / 1e6, 3) if realtime and d and b else None for b, d in zip(last, deadline)],
             "lag_ms": [round((a - (d - period_ns)) / 1e6, 3) if realtime and d else None for a, d in zip(wall, deadline)],
             "world_cpu_ms": deltas(cpu, 1e6), "world_wait_ms": deltas(wait, 1e6), "steal_ms": deltas(self.steal[:n], 1.0),
+            "phase_cpu_ms": {phase: np.round(self.phase_cpu[:n, i] / 1e6, 3).tolist() for i, phase in enumerate(PHASES)},
             "gc": {"collections": self.gc.counts, "slow": [{"ns": t, "generation": g, "ms": ms} for t, g, ms in self.gc.slow]},
             "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()},
             "plant": self.plant.report(),

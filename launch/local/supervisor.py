@@ -355,4 +355,5 @@ def _memory(samples: list[tuple[float, float]], warm_up: float) -> dict | None:
     warm = next(mb for t, mb in samples if t >= warm_at)
     return {"first": round(samples[0][1], 2), "after_warm_up": round(warm, 2), "last": round(samples[-1][1], 2),
             "max": round(max(mb for _, mb in samples), 2), "growth_after_warm_up": round(samples[-1][1] - warm, 2),
+            "max_after_warm_up": round(max(mb for t, mb in samples if t >= warm_at), 2),
             "samples": len(samples)}
