@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-hosts demo-ros2 test test-quick bench-solver bench-ros2 bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
+.PHONY: demo demo-hosts repeat-hosts demo-ros2 test test-quick bench-solver bench-ros2 bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -62,6 +62,10 @@ demo-hosts: $(STAMP) $(IPROUTE_STAMP)
 	$(VENV)/bin/fleet run launch/scenarios/paper-c-chain5.toml --in-process --quiet --summary runs/demo-hosts/reference.json > /dev/null
 	$(VENV)/bin/fleet compare runs/demo-hosts/summary.json runs/demo-hosts/reference.json
 	$(PY) -m launch.hosts.simulated --run-dir runs/demo-hosts-realtime --mode realtime
+
+# make demo-hosts TIMES times in a row (default 20): a good run over hosts must never fail, at teardown or before
+repeat-hosts: $(STAMP) $(IPROUTE_STAMP)
+	$(PY) -m bench.repeat_hosts --times $${TIMES:-20}
 
 # Five TurtleBot-class robots through the ROS 2 bridge, against five simulated ROS 2 robots
 # (fleet ros2-sim), in real time: the recording, the summary, the figures.

@@ -11,9 +11,11 @@ world steps that took more than 20 ms of its CPU after start-up, with the phase 
 
 The recording is written in parts of --part-minutes ([recording] part_minutes): within a part
 the recorder's memory grows with the file (the rerun SDK's chunk index, docs/recording.md) and
-a new part returns it, so the part's length bounds it. It exits 1 unless there is no late or
-missing command, no process rose more than 1 MB above its size after the first minute, and no
-world step after start-up took more than 20 ms of CPU.
+a new part returns it, so the part's length bounds it; the recorder is judged by its trend (its
+peak in the last third of the run against its peak in the first) and its bound is printed. It
+exits 1 unless there is no late or missing command, no other process rose more than 1 MB above
+its size after the first minute, the recorder's trend is under 1 MB, and no world step after
+start-up took more than 20 ms of CPU.
 """
 
 from __future__ import annotations
@@ -59,23 +61,31 @@ def main(argv=None) -> int:
     latency = [x for x in timing["latency_ms"] if x is not None]
     print(f"outcome {summary['outcome']}, {summary['steps']} steps; late {late}, missing {missing}; "
           f"step latency median {np.median(latency):.1f} ms, p99 {np.percentile(latency, 99):.1f} ms, max {max(latency):.1f} ms")
-    worst = 0.0
-    print(f"{'process':>12} {'after 1 min MB':>14} {'end MB':>8} {'growth MB':>9} {'peak above MB':>13}")
+    worst, trend = 0.0, 0.0
+    print(f"{'process':>12} {'after 1 min MB':>14} {'end MB':>8} {'growth MB':>9} {'peak above MB':>13} {'peaks by thirds MB':>22}")
     for name, process in summary["processes"].items():
         memory = process.get("rss_mb")
         if memory:
             peak = memory["max_after_warm_up"] - memory["after_warm_up"]
-            worst = max(worst, peak)
-            print(f"{name:>12} {memory['after_warm_up']:>14.1f} {memory['last']:>8.1f} {memory['growth_after_warm_up']:>+9.2f} {peak:>+13.2f}")
-    print(f"recording: {summary['recording'].get('parts')} parts of {args.part_minutes:g} min")
+            thirds = memory["max_by_thirds"]
+            if name == "recorder":  # its file's chunk index grows within a part: judged by its trend (module doc)
+                trend, bound = thirds[-1] - thirds[0], peak
+            else:
+                worst = max(worst, peak)
+            print(f"{name:>12} {memory['after_warm_up']:>14.1f} {memory['last']:>8.1f} {memory['growth_after_warm_up']:>+9.2f} "
+                  f"{peak:>+13.2f} {' / '.join(f'{x:.1f}' for x in thirds):>22}")
+    print(f"recording: {summary['recording'].get('parts')} parts of {args.part_minutes:g} min; the recorder rose at most "
+          f"{bound:+.2f} MB above its size after the first minute, and its peak in the last third of the run is {trend:+.2f} MB "
+          f"from its peak in the first (limit {GROWTH_LIMIT_MB:g}: no trend)")
     slow = world_stalls(timing)
     cpu = [x for x in timing["world_cpu_ms"][START_UP_STEPS:] if x is not None]
     print(f"world CPU per step after start-up: median {np.median(cpu):.2f} ms, p99 {np.percentile(cpu, 99):.2f} ms, "
           f"max {max(cpu):.2f} ms; {len(slow)} steps over {WORLD_STEP_CPU_MS:g} ms")
     for line in slow[:10]:
         print("  " + line)
-    ok = result.returncode == 0 and late == 0 and missing == 0 and worst <= GROWTH_LIMIT_MB and not slow
-    print(f"largest rise above the size after the first minute {worst:+.2f} MB (limit {GROWTH_LIMIT_MB:g}); {'PASS' if ok else 'FAIL'}")
+    ok = result.returncode == 0 and late == 0 and missing == 0 and worst <= GROWTH_LIMIT_MB and trend <= GROWTH_LIMIT_MB and not slow
+    print(f"largest rise of any other process above its size after the first minute {worst:+.2f} MB (limit {GROWTH_LIMIT_MB:g}); "
+          f"{'PASS' if ok else 'FAIL'}")
     return 0 if ok else 1
 
 

@@ -93,9 +93,11 @@ class World:
         # per step, preallocated (a long run adds no objects): poses out (monotonic ns, wall ns),
         # last cmd in and deadline (real time) (wall ns, or 0), this thread's CPU ns and run-queue
         # wait ns, the machine's steal ms (cumulative)
-        self.trace = np.zeros((scenario.steps, 6), dtype=np.int64)
-        self.steal = np.zeros(scenario.steps)
-        self.phase_cpu = np.zeros((scenario.steps, len(PHASES)), dtype=np.int64)  # ns of this thread's CPU per phase of a step
+        # per-step records, written into with np.full (not np.zeros, whose pages the kernel maps only when first written, so
+        # that the process's memory crept up by their size over a run: +0.5 MB in 10 minutes at 10 Hz)
+        self.trace = np.full((scenario.steps, 6), 0, dtype=np.int64)
+        self.steal = np.full(scenario.steps, 0.0)
+        self.phase_cpu = np.full((scenario.steps, len(PHASES)), 0, dtype=np.int64)  # ns of this thread's CPU per phase of a step
         self.gc = GcWatch()
         self.ready_ns = self.start_ns = 0  # monotonic: every participant up; step 0 published
         self._probe = SchedProbe()

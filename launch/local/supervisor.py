@@ -347,6 +347,12 @@ def _record_stack(child: Child) -> None:
         pass
 
 
+def _thirds(values: list[float]) -> list[float]:
+    """The largest value in each third of `values` (a trend shows as a rise from third to third)."""
+    n = len(values)
+    return [round(max(values[i * n // 3:max((i + 1) * n // 3, i * n // 3 + 1)]), 2) for i in range(3)] if n else []
+
+
 def _memory(samples: list[tuple[float, float]], warm_up: float) -> dict | None:
     if not samples:
         return None
@@ -356,4 +362,5 @@ def _memory(samples: list[tuple[float, float]], warm_up: float) -> dict | None:
     return {"first": round(samples[0][1], 2), "after_warm_up": round(warm, 2), "last": round(samples[-1][1], 2),
             "max": round(max(mb for _, mb in samples), 2), "growth_after_warm_up": round(samples[-1][1] - warm, 2),
             "max_after_warm_up": round(max(mb for t, mb in samples if t >= warm_at), 2),
+            "max_by_thirds": _thirds([mb for t, mb in samples if t >= warm_at]),
             "samples": len(samples)}

@@ -70,7 +70,7 @@ def test_the_recording_verifies_and_holds_every_step(chain_run):
     assert len(solve) == K + 1
 
 
-def test_a_recording_in_parts_holds_every_step_once_and_each_part_opens_alone(tmp_path):
+def test_a_recording_in_parts_holds_every_step_once_and_each_part_has_its_static_entities(tmp_path):
     from rerun.chunk import RrdReader
 
     result = run_fleet(tmp_path, "paper-c-chain5", "--set", "recording.part_minutes=0.25")  # 75 steps of dt 0.2 a part
@@ -78,6 +78,7 @@ def test_a_recording_in_parts_holds_every_step_once_and_each_part_opens_alone(tm
     parts = [tmp_path / "run.rrd", *(tmp_path / f"run.part{n}.rrd" for n in (1, 2, 3))]
     assert sorted(tmp_path.glob("*.rrd")) == sorted(parts)  # the final poses (step 300) stay in the last part
     assert summary_of(tmp_path)["recording"]["parts"] == 4 and "and 3 more parts" in result.stdout
+    assert (tmp_path / "run.rbl").exists()  # the blueprint, for a part opened alone
     seen = []
     for n, path in enumerate(parts):
         assert verify_recording(path).returncode == 0, path  # closed, with its footer

@@ -22,10 +22,12 @@ once; robots in the scenario's order):
 Timelines: sim_time (the step's t; the blueprint opens on it) and wall_time.
 
 Parts: a long run is written as several files ([recording] part_minutes: run.rrd, then
-run.part1.rrd, ...), each with the blueprint and the static entities, so each opens alone, and
-all with one recording id, so `rerun run*.rrd` shows them as one recording. The SDK holds an
-index of every chunk of a file until that file is closed (for its footer; ~4 KB of native
-memory per chunk here): a new part is what returns it (docs/recording.md, measured).
+run.part1.rrd, ...), all with one recording id, so `rerun run*.rrd` shows them as one
+recording, and each with the static entities. The SDK holds an index of every chunk of a file
+until that file is closed (for its footer; ~4 KB of native memory per chunk here): a new part is
+what returns it. The blueprint goes into run.rrd only, and once into run.rbl beside it (`rerun
+run.rbl run.part3.rrd` opens a later part alone with it): every blueprint sent to a file sink
+keeps ~1.4 MB of the SDK's memory for good (docs/recording.md, measured).
 
 Cost (measured, docs/performance.md): one rr.log per entity and step costs 25-850 us from
 Python; columns with numpy partition lengths cost ~20 us per entity and step. Memory: every
@@ -52,6 +54,7 @@ MODE_COLOURS = {
     "script": (160, 160, 160), "feedback": (150, 90, 200), "mpc": (40, 110, 230), "terminal": (40, 170, 80),
     "relaxed": (240, 150, 30), "fallback": (220, 40, 40), "singular": (0, 0, 0), None: (200, 200, 200),
 }
+APPLICATION = "formation-fleet"  # rerun's application id: a blueprint applies to the recordings of its id
 RADIUS = 3.0  # drawn size of a robot (the paper gives no units)
 BATCH = 100  # steps per send_columns, at most ...
 FLUSH_S = 10.0  # ... and at most this many seconds of wall time
@@ -154,7 +157,7 @@ class Recording:
         self._entered: set[int] = set()
         self._rejected = [0] * len(self.ids)
         self._last_t = 0.0
-        rr.init("formation-fleet", recording_id=recording_id)
+        rr.init(APPLICATION, recording_id=recording_id)
         rr.save(path, default_blueprint=blueprint(scenario))
         self._log_static()
         self._rows: list[dict] = []
@@ -203,7 +206,9 @@ class Recording:
         path = f"{stem}.part{len(self.parts)}.{suffix}" if dot else f"{self.path}.part{len(self.parts)}"
         self.event(f"the recording goes on in {path.rsplit('/', 1)[-1]} from step {k}", t=self._last_t)
         self.flush()
-        rr.save(path, default_blueprint=blueprint(self.scenario))  # replaces the file sink: the old file gets its footer
+        if len(self.parts) == 1:
+            blueprint(self.scenario).save(APPLICATION, f"{stem}.rbl" if dot else f"{self.path}.rbl")
+        rr.save(path)  # replaces the file sink: the old file gets its footer (no blueprint: see the module's doc)
         self.parts.append(path)
         self._log_static()
         self.event(f"part {len(self.parts) - 1} of the recording: steps from {k} (the earlier ones in "
