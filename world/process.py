@@ -322,6 +322,8 @@ class World:
         lag_ms         real time: how late the poses went out against the wall-clock schedule
         world_cpu_ms, world_wait_ms, steal_ms: over the step, the world's main thread on a CPU
                        and waiting for one, and the CPU time the host took from this machine
+                       (the kernel's run delay: on 6.18 it can count a sleep as a wait, tens of
+                       ms at a time; docs/performance.md, Soak)
         phase_cpu_ms   the main thread's CPU in each phase of step k (PHASES): measuring the plant,
                        publishing the poses, waiting for and reading the commands, applying them
         ready_ns, start_ns: monotonic times every participant was up and step 0 went out."""
