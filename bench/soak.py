@@ -91,7 +91,8 @@ def main(argv=None) -> int:
 
 def world_stalls(timing: dict) -> list[str]:
     """The world steps after start-up whose phases took more than WORLD_STEP_CPU_MS of its CPU, each
-    with its phases, its wait for a core, the host's steal and the garbage collections in it."""
+    with its phases, the kernel's run delay (not always a wait on 6.18: docs/performance.md) and
+    the host's steal."""
     phases = timing["phase_cpu_ms"]
     out = []
     for k in range(START_UP_STEPS, len(phases["measure"])):
@@ -99,7 +100,7 @@ def world_stalls(timing: dict) -> list[str]:
         if sum(parts.values()) > WORLD_STEP_CPU_MS:
             wait, steal = timing["world_wait_ms"][k], timing["steal_ms"][k]
             out.append(f"step {k}: {sum(parts.values()):.1f} ms ({', '.join(f'{n} {v:.1f}' for n, v in parts.items())}); "
-                       f"waited {wait} ms for a core, steal {steal} ms")
+                       f"run delay {wait} ms, steal {steal} ms")
     return out
 
 

@@ -249,6 +249,15 @@ def _in_process(args, scenario) -> int:
     return 0
 
 
+def _study_setup(args, scenario, kind: str) -> tuple[int, Path]:
+    """A study's worker count (0: one per core) and its output directory, made."""
+    import os
+
+    out = args.out or Path("runs") / f"{kind}-{scenario.name}-seed{args.seed}"
+    out.mkdir(parents=True, exist_ok=True)
+    return args.workers or os.cpu_count() or 1, out
+
+
 def _progress(done: int, total: int, what: str = "step") -> None:
     if done == total or done % max(1, total // 20) == 0:
         print(f"\r  {what} {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
@@ -354,8 +363,6 @@ def cmd_compare(args) -> int:
 
 
 def cmd_montecarlo(args) -> int:
-    import os
-
     from launch.analysis.montecarlo import Draw, format_table, picture, run_study, table
     from protocol.scenario import load_raw, parse
 
@@ -366,9 +373,7 @@ def cmd_montecarlo(args) -> int:
         return _usage("fleet montecarlo: --workers must be >= 0 (0: one per core)")
     raw = load_raw(args.scenario, args.overrides)
     scenario = parse(raw)
-    workers = args.workers or os.cpu_count() or 1
-    out = args.out or Path("runs") / f"montecarlo-{scenario.name}-seed{args.seed}"
-    out.mkdir(parents=True, exist_ok=True)
+    workers, out = _study_setup(args, scenario, "montecarlo")
     draw = Draw(offset=args.offset, heading=args.heading)
     print(f"{scenario.name}: {args.trials} trials, seed {args.seed}, offsets up to {draw.offset:g} and "
           f"{draw.heading:g} rad around the slots, {workers} workers")
@@ -386,8 +391,6 @@ def cmd_montecarlo(args) -> int:
 
 
 def cmd_encounters(args) -> int:
-    import os
-
     from launch.analysis.encounters import EncounterDraw, FieldDraw, encounter_picture, encounter_table, kind, run_encounters
     from protocol.scenario import load_raw, parse
 
@@ -399,14 +402,12 @@ def cmd_encounters(args) -> int:
     if what is None:
         return _usage(f"fleet encounters: {args.scenario} needs two waypoint roots (crossing-formations' kind) "
                       "or one and obstacles (obstacle-field's)")
-    workers = args.workers or os.cpu_count() or 1
-    out = args.out or Path("runs") / f"encounters-{scenario.name}-seed{args.seed}"
-    out.mkdir(parents=True, exist_ok=True)
+    workers, out = _study_setup(args, scenario, "encounters")
     if what == "formations":
         draw = EncounterDraw(angles=tuple(args.angles), offset=10.0 if args.offset is None else args.offset,
                              speeds=tuple(args.speeds) if args.speeds else None)
         print(f"{scenario.name}: {args.trials} encounters at {args.angles[0]:g}-{args.angles[1]:g} degrees, lateral offsets up to "
-              f"{args.offset:g}, seed {args.seed}, {workers} workers")
+              f"{draw.offset:g}, seed {args.seed}, {workers} workers")
     else:
         draw = FieldDraw() if args.offset is None else FieldDraw(lateral=args.offset)
         print(f"{scenario.name}: {args.trials} random obstacle fields ({len(scenario.obstacles)} obstacles within {draw.lateral:g} "

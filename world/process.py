@@ -94,7 +94,7 @@ class World:
         # last cmd in and deadline (real time) (wall ns, or 0), this thread's CPU ns and run-queue
         # wait ns, the machine's steal ms (cumulative)
         # per-step records, written into with np.full (not np.zeros, whose pages the kernel maps only when first written, so
-        # that the process's memory crept up by their size over a run: +0.5 MB in 10 minutes at 10 Hz)
+        # that the process's memory crept up by their size over a run: 0.28 MB for 6,000 steps of `trace`)
         self.trace = np.full((scenario.steps, 6), 0, dtype=np.int64)
         self.steal = np.full(scenario.steps, 0.0)
         self.phase_cpu = np.full((scenario.steps, len(PHASES)), 0, dtype=np.int64)  # ns of this thread's CPU per phase of a step

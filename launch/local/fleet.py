@@ -193,7 +193,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
             stopped = _stopping(stop)
         finally:
             _teardown(supervisor, router=False)  # on any outcome or stop, before this session closes
-            bus.pump(0.1)  # the recorder's report, put as it closed its file
+            if bus.record_report is None:
+                bus.pump(0.1)  # the recorder's report, put as it closed its file (after a stop: not waited for above)
             for remote_host in hosts.values():
                 remote_host.close()
     return outcome, stopped

@@ -66,6 +66,13 @@ def test_encounters_do_not_depend_on_the_number_of_workers_and_the_command_write
     assert bad.returncode == 2 and "two waypoint roots" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
 
 
+def test_encounters_with_the_default_offset_say_which_it_is(tmp_path):
+    result = subprocess.run([*FLEET, "encounters", "crossing-formations", "--trials", "1", "--workers", "1", "--angles", "90", "90",
+                             "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-1500:]  # (it once failed formatting the offset it was not given)
+    assert "lateral offsets up to 10," in result.stdout and (tmp_path / "encounters.json").exists()
+
+
 def test_obstacle_fields_do_not_depend_on_the_number_of_workers():
     from launch.analysis.encounters import FieldDraw, run_encounters
 
