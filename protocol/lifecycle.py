@@ -58,9 +58,18 @@ def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None
                            stack to stderr, for the log, should the process still be there;
       deadline + 0.5 s     SIGALRM, left at its default action, ends the process from the
                            kernel even if a native call holds the GIL forever.
-    An exit by SIGALRM therefore always means "stopped, and its unwinding hung"."""
+    An exit by SIGALRM therefore always means "stopped, and its unwinding hung".
+
+    A stop signal sent to the process may be delivered to any of its threads that does not block
+    it (Zenoh's and rerun's native threads block none), and a Python handler runs only when the
+    main thread next runs bytecode: a main thread asleep in a long wait would never see it (the
+    router's sleep(3600) did exactly that: its log ended at "router listening" and it was killed
+    after its grace). So the signal also writes its number to a wakeup pipe, and a relay thread
+    sends it on to the main thread, whose wait it interrupts; the handler acts once."""
     import faulthandler
     import threading
+
+    stopping = threading.Event()
 
     def expire(signum: int) -> None:
         print(f"{os.path.basename(sys.argv[0])}[{os.getpid()}]: still unwinding {deadline:.1f} s after "
@@ -68,6 +77,9 @@ def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None
         os._exit(128 + signum)
 
     def handler(signum, frame):
+        if stopping.is_set():  # the relay's copy of a signal the main thread already had
+            return
+        stopping.set()
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # one stop is enough: a second one must not
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # interrupt the unwinding (a recording closing)
         watchdog = threading.Timer(deadline, expire, args=(signum,))
@@ -83,6 +95,30 @@ def install_stop_handlers(deadline: float = STOP_DEADLINE, on_stop=None) -> None
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    _relay_to_main_thread((signal.SIGINT, signal.SIGTERM))
+
+
+def _relay_to_main_thread(signums: tuple[int, ...]) -> None:
+    """Send each of `signums` that the process receives on to the main thread (see
+    install_stop_handlers), through the wakeup pipe that CPython's C handler writes to in
+    whichever thread the kernel chose. Once per process."""
+    import threading
+
+    if getattr(_relay_to_main_thread, "started", False):
+        return
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+    main = threading.main_thread().ident
+
+    def relay() -> None:
+        while True:
+            for signum in os.read(read_end, 64):
+                if signum in signums:
+                    signal.pthread_kill(main, signum)
+
+    threading.Thread(target=relay, name="signal-relay", daemon=True).start()
+    _relay_to_main_thread.started = True
 
 
 def process_logger(name: str) -> logging.Logger:

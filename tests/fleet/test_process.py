@@ -95,3 +95,74 @@ def test_a_client_waits_for_a_router_that_starts_after_it_and_gives_up_on_none()
         router.terminate()
         router.wait(10)
     assert router.returncode in (143, -15)  # stopped by us, by PID; nothing left
+
+
+SLEEPER = """
+import sys, threading, time
+from protocol.lifecycle import Stop, install_stop_handlers
+install_stop_handlers(deadline=0.3)
+other = threading.Thread(target=time.sleep, args=(60,), daemon=True)
+other.start()
+print(threading.get_native_id(), other.native_id, flush=True)
+try:
+    time.sleep(3600)  # one long wait, as the router's
+except Stop:
+    sys.exit(130)
+"""
+
+
+def tgkill(pid: int, tid: int, sig: int) -> None:
+    """Send `sig` to one thread of `pid`: what the kernel does with a signal sent to the process
+    when it picks that thread (any thread that does not block the signal may be picked)."""
+    import ctypes
+    import os
+
+    if ctypes.CDLL(None, use_errno=True).syscall(234, pid, tid, sig) != 0:  # x86-64's tgkill
+        raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+
+
+def test_a_stop_signal_taken_by_another_thread_still_stops_a_main_thread_in_a_long_wait():
+    # Python runs handlers in the main thread only: without the relay the signal would wait for
+    # the end of the sleep (3600 s), the hang at close seen once of a router over hosts.
+    import platform
+
+    if platform.machine() != "x86_64":
+        pytest.skip("tgkill's syscall number here is x86-64's")
+    child = subprocess.Popen([sys.executable, "-c", SLEEPER], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        main_tid, other_tid = map(int, child.stdout.readline().split())
+        assert main_tid == child.pid and other_tid != child.pid
+        tgkill(child.pid, other_tid, signal.SIGTERM)
+        _, err = child.communicate(timeout=10)
+        assert child.returncode == 130, (child.returncode, err)  # the handler ran, in the main thread
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+
+
+def test_a_router_stops_whichever_of_its_threads_the_signal_reaches():
+    import os
+    import platform
+
+    from launch.local.supervisor import free_port
+    from protocol.lifecycle import STOP_EXIT_CODES
+
+    if platform.machine() != "x86_64":
+        pytest.skip("tgkill's syscall number here is x86-64's")
+    router = subprocess.Popen([sys.executable, "-m", "launch.cli", "router", "--listen", f"tcp/127.0.0.1:{free_port()}"],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert router.stdout.readline().startswith("router listening"), router.stderr.read()
+        threads = {int(t): open(f"/proc/{router.pid}/task/{t}/comm").read().strip() for t in os.listdir(f"/proc/{router.pid}/task")}
+        zenoh_threads = [t for t, name in threads.items() if t != router.pid and not name.startswith("python")]
+        assert len(zenoh_threads) >= 2, threads  # Zenoh's runtime ("app-0", "net-0", ...): threads that block no signal
+        tgkill(router.pid, zenoh_threads[-1], signal.SIGTERM)
+        sent = time.monotonic()
+        _, err = router.communicate(timeout=10)
+        assert router.returncode in STOP_EXIT_CODES and "unwinding" not in err, (router.returncode, threads, err)
+        assert time.monotonic() - sent < 2.0  # the supervisor's grace for a router
+    finally:
+        if router.poll() is None:
+            router.kill()
+            router.wait()
