@@ -76,7 +76,7 @@ def _run_parsers(sub) -> None:
     run.add_argument("--mode", choices=MODES, help="default: lockstep, or realtime for ROS 2 robots ([plant] kind = \"ros2\")")
     run.add_argument("--rtf", type=float, default=1.0, help="real-time factor in realtime mode (2 = twice as fast)")
     run.add_argument("--ros2-sim", action="store_true", help="also start simulated ROS 2 robots (fleet ros2-sim) for a ROS 2 plant")
-    run.add_argument("--record", type=Path, help="recording path (default RUN_DIR/run.rrd)")
+    run.add_argument("--record", type=Path, help="recording path (default RUN_DIR/run.rrd; with --in-process, only when given)")
     run.add_argument("--summary", type=Path, help="summary JSON path (default RUN_DIR/summary.json)")
     run.add_argument("--run-dir", type=Path, help="run directory (default runs/<scenario>-<timestamp>-<id>/)")
     run.add_argument("--quiet", action="store_true", help="print no progress")
@@ -239,7 +239,15 @@ def _in_process(args, scenario) -> int:
     from launch.analysis.runner import run_in_process
     from launch.analysis.summary import build_summary, format_summary
 
-    record = run_in_process(scenario, progress=None if args.quiet else _progress)
+    progress = None if args.quiet else _progress
+    if args.record is not None:  # the recording the fleet's recorder would write, from this one process
+        from launch.analysis.record import record_in_process
+
+        args.record.parent.mkdir(parents=True, exist_ok=True)
+        record = record_in_process(scenario, str(args.record), progress=progress)
+        print(f"recording written to {args.record}")
+    else:
+        record = run_in_process(scenario, progress=progress)
     summary = build_summary(scenario, record, mode="in-process")
     print(format_summary(summary))
     if args.summary is not None:

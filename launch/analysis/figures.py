@@ -56,7 +56,7 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     ids = [str(x) for x in trace["robot_ids"]]
     run = {"scenario": scenario, "ids": ids, "poses": trace["poses"], "inputs": trace["inputs"],
-           "t": np.arange(trace["inputs"].shape[0] + 1) * scenario.dt, "colours": robot_colours(len(ids)) / 255.0}
+           "t": np.arange(trace["inputs"].shape[0] + 1) * scenario.dt, "colours": robot_colours(scenario) / 255.0}
     written = []
     for name, draw in (("trajectories", _trajectories), ("errors", _errors), ("inputs", _inputs)):
         figure = draw(plt, **run)

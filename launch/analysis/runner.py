@@ -84,13 +84,16 @@ def standing(scenario: Scenario, robot_id: str):
     return initial_plan(scenario.plan_length(robot_id))
 
 
-def run_in_process(scenario: Scenario, *, progress=None, inspect=None) -> RunRecord:
-    """progress(k + 1, K) after each step; inspect(k, controllers, decisions) after the decisions of step k."""
+def run_in_process(scenario: Scenario, *, progress=None, inspect=None, started=None) -> RunRecord:
+    """progress(k + 1, K) after each step; inspect(k, controllers, decisions) after the decisions of
+    step k; started(record) once, before step 0, with the record being filled."""
     ids = tuple(r.id for r in scenario.robots)
     controllers = {rid: build_controller(scenario, rid) for rid in ids}
     K, N = scenario.steps, len(ids)
     record = RunRecord(robot_ids=ids, poses=np.empty((K + 1, N, 3)), inputs=np.empty((K, N, 2)))
     record.poses[0] = [r.pose for r in scenario.robots]
+    if started is not None:
+        started(record)
     plans: dict[str, np.ndarray] = {}
     start = time.perf_counter()
     for k in range(K):

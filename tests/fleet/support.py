@@ -75,15 +75,16 @@ def assert_recording_closed(run_dir: Path) -> None:
     raise AssertionError(f"recording not closed: {result.stderr.strip()[-300:]}\nrecorder: {ended}\n{tail}")
 
 
-def read_events(path: Path) -> list[str]:
-    """Every event of a recording, in sim-time order (the same order for equal times as logged).
+def read_events(path: Path, under: str = "/events") -> list[str]:
+    """Every event of a recording (of the text logs at `under` and below: "/modes" for every
+    robot's mode switches), in sim-time order (the same order for equal times as logged).
     Read chunk by chunk: the dataframe reader (read_recording) keeps one row per index value, so
     two events logged at the same sim time in different batches would show as one there."""
     from rerun.chunk import RrdReader
 
     rows = []
     for chunk in RrdReader(path).stream():
-        if chunk.entity_path == "/events":
+        if chunk.entity_path == under or chunk.entity_path.startswith(under + "/"):
             batch = chunk.to_record_batch()
             ids, times, texts = (batch.column(name).to_pylist() for name in ("rerun.controls.RowId", "sim_time", "TextLog:text"))
             rows += [(t, row_id, text) for t, row_id, row in zip(times, ids, texts) for text in row or ()]

@@ -64,7 +64,9 @@ def test_the_recording_verifies_and_holds_every_step(chain_run):
     assert len(frame_poses) == K + 1 and np.allclose(np.array(list(frame_poses.iloc[-1]))[0], 0.0, atol=1e-4)
     texts = read_events(path)
     assert any("enters X_f" in t for t in texts) and any(t.startswith("done at step") for t in texts)
-    assert any("mpc -> terminal" in t or "relaxed -> terminal" in t for t in texts)
+    switches = read_events(path, "/modes")  # each robot's mode switches, beside the milestones
+    assert any(t in ("mpc -> terminal", "relaxed -> terminal") for t in switches), switches[:10]
+    assert not any("->" in t for t in texts)
     assert not any(" lost" in t for t in texts), [t for t in texts if " lost" in t]  # the robots leave on the final poses: no loss
     solve = frame["/mpc/solve_ms:Scalars:scalars"].dropna()
     assert len(solve) == K + 1

@@ -26,10 +26,13 @@ def _wait_http(url: str, timeout: float) -> bytes:
             time.sleep(0.2)
 
 
-def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, timeout: float = 90.0) -> Path:
+def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, timeout: float = 90.0,
+                times: tuple[float, ...] = ()) -> list[Path]:
     """Open rrd in the web viewer (gRPC, web and DevTools ports on 127.0.0.1) and screenshot it
-    every 2 s until ready(png bytes) or timeout; returns the last screenshot's path. Stops both
-    processes by PID."""
+    until ready(png bytes) or timeout, once loaded (the viewer puts its time cursor at the end:
+    `out`) and then with its cursor at each of `times` (s of sim_time: out's stem with the time
+    added); returns their paths. Every screenshot costs a frame of the software rasterizer
+    (2.5-5 s here), so there are few. Stops both processes by PID."""
     import rerun_cli
     import websocket
 
@@ -63,13 +66,23 @@ def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, tim
         call("Emulation.setDeviceMetricsOverride", width=1600, height=1000, deviceScaleFactor=1, mobile=False)
         source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
         call("Page.navigate", url=f"http://127.0.0.1:{web}/?url={source}")
-        deadline = time.monotonic() + timeout
-        while True:
-            time.sleep(2.0)
-            png = base64.b64decode(call("Page.captureScreenshot", format="png")["result"]["data"])
-            out.write_bytes(png)
-            if ready(png) or time.monotonic() > deadline:
-                return out
+        def shoot(path: Path, at: float | None, deadline: float) -> None:
+            while True:
+                if at is None:
+                    time.sleep(2.0)
+                else:
+                    _set_time(call, at)  # (and waits for the viewer to draw)
+                png = base64.b64decode(call("Page.captureScreenshot", format="png")["result"]["data"])
+                path.write_bytes(png)
+                if ready(png) or time.monotonic() > deadline:
+                    return
+
+        shoot(out, None, time.monotonic() + timeout)  # loaded, the cursor where the viewer puts it: at the end
+        shots = [out]
+        for at in times:
+            shots.append(out.with_name(f"{out.stem}-{at:g}s{out.suffix}"))
+            shoot(shots[-1], at, time.monotonic() + timeout)
+        return shots
     finally:
         for process in (browser, viewer):
             if process is not None:
@@ -81,6 +94,28 @@ def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, tim
                     process.wait(5)
         left = _serving(grpc)
         assert not left, f"viewer processes left on port {grpc}: {left}"
+
+
+TIME_FIELD = (1490, 986)  # where the collapsed time panel has its current-time field, at 1600 x 1000
+
+
+def _set_time(call, at: float) -> None:
+    """Move the time cursor to `at` s of sim_time as a person does: type it into the time panel's
+    field. (A viewer URL's #when= fragment is not honoured for a proxied recording.)"""
+    def click(count: int) -> None:
+        for kind in ("mousePressed", "mouseReleased"):
+            call("Input.dispatchMouseEvent", type=kind, x=TIME_FIELD[0], y=TIME_FIELD[1], button="left", clickCount=count)
+
+    def key(name: str, code: str, vk: int, modifiers: int = 0) -> None:
+        for kind in ("keyDown", "keyUp"):
+            call("Input.dispatchKeyEvent", type=kind, key=name, code=code, modifiers=modifiers, windowsVirtualKeyCode=vk)
+
+    click(1)
+    click(2)
+    key("a", "KeyA", 65, modifiers=2)  # Ctrl+A: replace what the field holds
+    call("Input.insertText", text=f"+{at:g}s")
+    key("Enter", "Enter", 13)
+    time.sleep(0.3)
 
 
 def _serving(port: int) -> list[int]:

@@ -25,7 +25,7 @@ LAYERS = (
 CONFINED = {
     "zenoh": ("protocol.bus", "agents.process", "world.process", "launch.hosts.daemon", "launch.hosts.remote",
               "bench.profile_fleet"),
-    "rerun": ("world.recording.writer", "bench.rerun_file_memory"),  # (the latter: a reproduction with rerun alone)
+    "rerun": ("world.recording.writer", "world.recording.blueprint", "bench.rerun_file_memory"),  # (the last: a reproduction with rerun alone)
     "matplotlib": ("launch.analysis", "bench"),
     **{ros: ("world.ros2",) for ros in ("rclpy", "geometry_msgs", "nav_msgs", "visualization_msgs", "std_msgs", "builtin_interfaces")},
 }

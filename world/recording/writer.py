@@ -1,24 +1,36 @@
 """What a run's Rerun recording holds, and how it is written: a batch of steps at a time, in
 columns (`rr.send_columns`), one call per entity per batch. Only the recorder uses this.
 
-Every robot has one colour everywhere (map, root's frame and plots: `robot_colours`); the ring
-around a robot is the colour of its mode. Entities (each archetype carries the whole fleet at
-once; robots in the scenario's order):
+Every robot has one colour everywhere (map, root's frame and plots: palette.robot_colours: its
+own up to 12 robots, by depth in its formation beyond); the ring around a robot is the colour of
+its mode. The layout is blueprint.py's. Entities (each archetype carries the whole fleet at once;
+robots in the scenario's order):
+  map                      translated by minus the robots' mean position at every step: the
+                           world view follows the fleet (blueprint.py)
   map/obstacles            the scenario's obstacles (grey circles), static
   map/robots, map/bodies   an arrow per robot in a ring (as the paper draws robots; the ring is its
-                           safety circle, of radius safety.radius), labelled
+                           safety circle, of radius safety.radius), labelled up to 12 robots
+  map/dots                 a dot per robot of a fixed size on screen, so a robot shows at any zoom
+  map/labels               beyond 12 robots, the labels that can be read: the roots, every k-th
+                           robot (about LABELS of them) and the WORST robots by position error
+                           (with it), chosen again at every step
   map/trail                each robot's position at every step (the view shows all steps up to
-                           the time cursor: the trails)
+                           the time cursor: the trails), in dots of a fixed size on screen
   map/predicted            each robot's predicted path: its cmd u(k) then its plan, on the model
   map/edges, map/slots     formation edges leader -> follower; each follower's desired slot
-  frame/...                the same (robots, bodies, predicted, slots) in the root's frame,
-                           where the slots stand still and each robot's convergence shows
+  frame/...                the same (robots, bodies, dots, labels, predicted, slots) in the root's
+                           frame, where the slots stand still and each robot's convergence shows
   errors/position          |(dx, dy)| of (3), per follower;  errors/heading: dtheta (rad)
   formation/{l,eta} and formation/{l,eta}_setpoint   actual value and set point per follower
   inputs/{v,w} and inputs/{v,w}_limits              applied inputs and the bounds of U
-  mpc/cost (J*), mpc/solve_ms, bus/latency_ms (each command from its send stamp to the world)
-  events          start, mode switches, first entry into X_f, lost and returning robots,
-                  rejected messages, the end; on the sim_time timeline
+  mpc/cost (J*), mpc/log10_cost, mpc/solve_ms, bus/latency_ms (each command from its send stamp
+                           to the world), safety/separation, avoid/clearance
+  fleet/...                the fleet at a glance, one value or two per step: position and heading
+                           error (median, worst), the share of followers in X_f, of robots at each
+                           bound of U, of robots without a decision, the closest separation, solve
+                           time and latency (median, worst)
+  events                   milestones (milestones.py), on the sim_time timeline
+  modes/<robot>            each robot's mode switches and avoidance states
 Timelines: sim_time (the step's t; the blueprint opens on it) and wall_time.
 
 Parts: a long run is written as several files ([recording] part_minutes: run.rrd, then
@@ -43,12 +55,13 @@ import time
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from protocol.scenario import Scenario
 from protocol.scenario.model import SAFETY_RADIUS
 from world.model import fleet_rollout
-from world.recording.palette import robot_colours
+from world.recording.blueprint import blueprint
+from world.recording.milestones import Milestones
+from world.recording.palette import DISTINCT, robot_colours
 
 MODE_COLOURS = {
     "script": (160, 160, 160), "feedback": (150, 90, 200), "mpc": (40, 110, 230), "terminal": (40, 170, 80),
@@ -56,70 +69,25 @@ MODE_COLOURS = {
 }
 APPLICATION = "formation-fleet"  # rerun's application id: a blueprint applies to the recordings of its id
 RADIUS = 3.0  # drawn size of a robot (the paper gives no units)
+DOT = 4.0  # UI points: a robot's dot on the maps, whatever the zoom
+TRAIL = 1.5  # UI points: a trail's dots
+LABELS = 8  # beyond DISTINCT robots, about this many labelled besides the roots and the worst
+WORST = 3  # robots labelled with their position error, at every step
+NEUTRAL = (120, 120, 120)  # bounds of U and set points: not a robot's colour
 BATCH = 100  # steps per send_columns, at most ...
 FLUSH_S = 10.0  # ... and at most this many seconds of wall time
-LEGEND_MAX = 12  # the first plot shows a legend up to this many robots (beyond, the colours match the map's labels)
-PLOTS = (  # (view name, entities): one plot per quantity
-    ("position error |(dx, dy)|", ("errors/position",)),
-    ("heading error dtheta (rad)", ("errors/heading",)),
-    ("l and its set point", ("formation/l", "formation/l_setpoint")),
-    ("eta and its set point (rad)", ("formation/eta", "formation/eta_setpoint")),
-    ("v and U", ("inputs/v", "inputs/v_limits")),
-    ("w and U (rad per time unit)", ("inputs/w", "inputs/w_limits")),
-    ("J* (cost of the applied plan)", ("mpc/cost",)),
-    ("solve time (ms)", ("mpc/solve_ms",)),
-    ("command latency (ms)", ("bus/latency_ms",)),
-    ("separation minus safety distance (< 0: too close)", ("safety/separation",)),
-)
-AVOID_PLOT = ("avoidance: predicted clearance of the plan", ("avoid/clearance",))  # when a robot avoids
 AVOID_COLOURS = {"active": (255, 170, 0), "relaxed": (230, 20, 20)}  # a robot's ring while it gives way / intrudes
-
-
-def nominal_slots(scenario: Scenario) -> np.ndarray:
-    """(N, 2): each robot's position on the nominal start (Scenario.slot_poses)."""
-    slots = scenario.slot_poses()
-    return np.array([slots[r.id][:2] for r in scenario.robots])
-
-
-def _bounds(points: np.ndarray, margin: float) -> rrb.VisualBounds2D:
-    low, high = points.min(axis=0) - margin, points.max(axis=0) + margin
-    return rrb.VisualBounds2D(x_range=[float(low[0]), float(high[0])], y_range=[float(low[1]), float(high[1])])
-
-
-def blueprint(scenario: Scenario) -> rrb.Blueprint:
-    """Opens on sim_time: the map in the root's frame (framed on the formation) beside the world
-    map (framed on the start, the obstacles and the routes), the events below; one plot per
-    quantity on the right."""
-    trail = rrb.VisibleTimeRanges([rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.infinite(),
-                                                        end=rrb.TimeRangeBoundary.cursor_relative())])
-    slots = nominal_slots(scenario)
-    root = slots[scenario.robots.index(scenario.robot(scenario.graph.roots[0]))]
-    starts = np.array([r.pose[:2] for r in scenario.robots])
-    # the world view frames the start, the obstacles and the waypoint roots' routes
-    scene = [starts, slots] + [np.array(o.center) + o.radius * np.array([[-1, -1], [1, 1]]) for o in scenario.obstacles]
-    scene += [np.array(r.route.waypoints) for r in scenario.robots if r.route is not None]
-    unit = float(np.median([r.safety_radius for r in scenario.robots])) / SAFETY_RADIUS  # the margins below: the paper's units
-    # one legend (the first plot's): every plot and the map share the robots' colours
-    shown = PLOTS + ((AVOID_PLOT,) if any(r.avoid for r in scenario.robots) else ())
-    legends = [rrb.PlotLegend("RightTop", visible=n == 0 and len(scenario.robots) <= LEGEND_MAX) for n in range(len(shown))]
-    plots = [rrb.TimeSeriesView(origin="/", contents=[f"/{e}" for e in entities], name=name, plot_legend=legend)
-             for (name, entities), legend in zip(shown, legends)]
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Horizontal(
-                    rrb.Spatial2DView(origin="/frame", name="formation in the root's frame",
-                                      visual_bounds=_bounds(slots - root, 25.0 * unit)),
-                    rrb.Spatial2DView(origin="/map", name="world", overrides={"map/trail": trail},
-                                      visual_bounds=_bounds(np.vstack(scene), 40.0 * unit)),
-                ),
-                rrb.TextLogView(origin="/events", name="events"), row_shares=[3, 1]),
-            rrb.Grid(*plots, grid_columns=3),
-            column_shares=[1, 1],
-        ),
-        rrb.TimePanel(timeline="sim_time"),
-        collapse_panels=True,
-    )
+FLEET_SERIES = {  # entity: (series names, colours)
+    "fleet/position_error": (("median", "worst"), ((31, 119, 180), (214, 39, 40))),
+    "fleet/heading_error": (("median |dtheta|", "worst |dtheta|"), ((31, 119, 180), (214, 39, 40))),
+    "fleet/in_terminal_set": (("in X_f",), ((44, 160, 44),)),
+    "fleet/at_bound": (("v at v_min", "v at v_max", "w at w_min", "w at w_max"),
+                       ((23, 190, 207), (31, 119, 180), (255, 127, 14), (214, 39, 40))),
+    "fleet/no_decision": (("no decision (lost or late)",), ((214, 39, 40),)),
+    "fleet/closest": (("closest robot or obstacle",), ((148, 103, 189),)),
+    "fleet/solve_ms": (("median", "worst"), ((31, 119, 180), (214, 39, 40))),
+    "fleet/latency_ms": (("median", "worst"), ((31, 119, 180), (214, 39, 40))),
+}
 
 
 class Recording:
@@ -128,7 +96,7 @@ class Recording:
 
     SERIES = ("errors/position", "errors/heading", "formation/l", "formation/eta", "formation/l_setpoint",
               "formation/eta_setpoint", "inputs/v", "inputs/w", "inputs/v_limits", "inputs/w_limits", "mpc/cost",
-              "mpc/solve_ms", "bus/latency_ms", "safety/separation", "avoid/clearance")
+              "mpc/log10_cost", "mpc/solve_ms", "bus/latency_ms", "safety/separation", "avoid/clearance", *FLEET_SERIES)
 
     def __init__(self, scenario: Scenario, path: str, recording_id: str):
         self.scenario = scenario
@@ -136,15 +104,18 @@ class Recording:
         self.ids = tuple(r.id for r in scenario.robots)
         self.index = {rid: n for n, rid in enumerate(self.ids)}
         robots = scenario.robots
-        self.colours = robot_colours(len(self.ids))
+        self.colours = robot_colours(scenario)
         self.root = self.index[scenario.graph.roots[0]]
-        self.followers = np.array([n for n, r in enumerate(robots) if r.leader is not None], dtype=int)
+        self.is_root = np.array([r.leader is None for r in robots])
+        self.followers = np.flatnonzero(~self.is_root)
         self.leaders = np.array([self.index[robots[n].leader] for n in self.followers], dtype=int)
         self.slot = np.array([robots[n].setpoint.cartesian for n in self.followers], dtype=np.float64).reshape(-1, 2)
         self.setpoints = np.array([(robots[n].setpoint.l, robots[n].setpoint.eta) for n in self.followers]).reshape(-1, 2)
         limited = [r.limits for r in robots if r.limits is not None]
         self.limits = None if not limited else (
             (min(b.v_min for b in limited), max(b.v_max for b in limited)), (min(b.w_min for b in limited), max(b.w_max for b in limited)))
+        nan = math.nan  # each robot's own bounds of U, for the share of robots at a bound
+        self._bounds = np.array([(b.v_min, b.v_max, b.w_min, b.w_max) if b else (nan,) * 4 for b in (r.limits for r in robots)])
         self.horizon = max(scenario.plan_length(rid) for rid in self.ids) + 1  # cmd, then the plan
         self.rings = np.repeat([[r.safety_radius] for r in robots], 2, axis=1)  # (N, 2): each robot's safety circle
         self._radius = np.array([r.safety_radius for r in robots])
@@ -152,16 +123,16 @@ class Recording:
         # paper's units); a scenario in metres (ROS 2 robots, radius 0.15) gets them in proportion
         self.unit = float(np.median(self._radius)) / SAFETY_RADIUS
         self._obstacles = np.array([(*o.center, o.radius) for o in scenario.obstacles]).reshape(-1, 3)
-        self._avoid = ["clear"] * len(self.ids)
-        self._modes: list = [None] * len(self.ids)
-        self._entered: set[int] = set()
-        self._rejected = [0] * len(self.ids)
+        self.few = len(self.ids) <= DISTINCT  # every robot labelled; beyond, the labels that can be read
+        every = max(1, math.ceil(len(self.ids) / LABELS))
+        kth = np.arange(len(self.ids)) % every == every - 1
+        self._labelled = np.flatnonzero(self.is_root | (kth & (not self.few)))
+        self.milestones = Milestones(self.ids, self.is_root)
         self._last_t = 0.0
         rr.init(APPLICATION, recording_id=recording_id)
         rr.save(path, default_blueprint=blueprint(scenario))
         self._log_static()
         self._rows: list[dict] = []
-        self._events: list[tuple[float, str, str]] = []  # (sim time, text, level), sent with the batch
         self._flushed_at = time.monotonic()
 
     def _log_static(self) -> None:
@@ -169,24 +140,29 @@ class Recording:
         follower_colours = self.colours[self.followers]
         for entity in self.SERIES:
             quantity = entity.split("/")[1]
-            if entity.endswith("_limits"):
+            if entity in FLEET_SERIES:
+                names, colours = FLEET_SERIES[entity]
+                rr.log(entity, rr.SeriesLines(names=list(names), colors=list(colours)), static=True)
+            elif entity.endswith("_limits"):
                 q = quantity[0]
-                rr.log(entity, rr.SeriesLines(names=[f"{q} min", f"{q} max"], colors=[(200, 60, 60)] * 2, widths=0.5), static=True)
+                rr.log(entity, rr.SeriesLines(names=[f"{q} min", f"{q} max"], colors=[NEUTRAL] * 2, widths=1.0), static=True)
             elif entity.endswith("_setpoint"):
                 q = quantity.split("_")[0]
-                rr.log(entity, rr.SeriesLines(names=[f"{q}^d {f}" for f in followers], colors=follower_colours, widths=0.5),
-                       static=True)
+                rr.log(entity, rr.SeriesLines(names=[f"{q}^d {f}" for f in followers], colors=[NEUTRAL] * len(followers),
+                                              widths=1.5), static=True)
             elif entity.startswith(("errors/", "formation/")):
                 rr.log(entity, rr.SeriesLines(names=[f"robot {f}" for f in followers], colors=follower_colours), static=True)
             else:
                 rr.log(entity, rr.SeriesLines(names=[f"robot {r}" for r in self.ids], colors=self.colours), static=True)
-        for group in ("map", "frame"):
+        for group in ("map", "frame"):  # up to DISTINCT robots every label in the root's frame; the world's view is wide
             rr.log(f"{group}/robots", rr.Arrows2D.from_fields(labels=list(self.ids), colors=self.colours, radii=0.4 * self.unit,
-                                                              show_labels=True), static=True)
+                                                              show_labels=self.few and group == "frame"), static=True)
             rr.log(f"{group}/bodies", rr.Ellipses2D.from_fields(line_radii=0.35 * self.unit), static=True)
+            rr.log(f"{group}/dots", rr.Points2D.from_fields(colors=self.colours, radii=rr.Radius.ui_points(DOT)), static=True)
+            rr.log(f"{group}/labels", rr.Points2D.from_fields(radii=rr.Radius.ui_points(0.5), show_labels=True), static=True)
             rr.log(f"{group}/predicted", rr.LineStrips2D.from_fields(colors=self.colours, radii=0.2 * self.unit), static=True)
             rr.log(f"{group}/slots", rr.Points2D.from_fields(colors=follower_colours, radii=0.9 * self.unit), static=True)
-        rr.log("map/trail", rr.Points2D.from_fields(colors=self.colours, radii=0.4 * self.unit), static=True)
+        rr.log("map/trail", rr.Points2D.from_fields(colors=self.colours, radii=rr.Radius.ui_points(TRAIL)), static=True)
         obstacles = self.scenario.obstacles
         if obstacles:
             rr.log("map/obstacles", rr.Ellipses2D(centers=[o.center for o in obstacles], half_sizes=[(o.radius, o.radius) for o in obstacles],
@@ -217,7 +193,7 @@ class Recording:
 
     def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """An event at sim time t (default: the newest step added), written with the next batch."""
-        self._events.append((self._last_t if t is None else t, text, level))
+        self.milestones.events.append((self._last_t if t is None else t, text, level))
 
     # ------------------------------------------------------------ rows
     def add(self, k: int, wall_ns: int, poses: np.ndarray, decisions: list, latency_ms: dict[str, float]) -> None:
@@ -244,45 +220,94 @@ class Recording:
         leader = poses[self.leaders]
         c, s = np.cos(leader[:, 2]), np.sin(leader[:, 2])
         slots = leader[:, :2] + np.stack([c * self.slot[:, 0] - s * self.slot[:, 1], s * self.slot[:, 0] + c * self.slot[:, 1]], axis=1)
-        modes = [d.mode if d is not None else ("script" if self.scenario.robots[j].leader is None else None)
-                 for j, d in enumerate(decisions)]
+        modes = [d.mode if d is not None else ("script" if self.is_root[j] else None) for j, d in enumerate(decisions)]
+        separation, pairs = self._separation(poses)
         if k < self.scenario.steps:  # the final poses carry no decisions
-            self._note_events(t, modes, decisions)
+            self.milestones.step(t, modes, decisions, pairs)
+        position_error = np.hypot(errors[:, 0], errors[:, 1])
+        cost = self._values(decisions, "cost")
+        solve_ms = self._values(decisions, "solve_ms")
+        latency = np.array([latency_ms.get(rid, nan) for rid in self.ids], dtype=np.float64)
+        labelled, texts = self._labels(position_error)
         frame = self._to_root_frame(poses)
         heading = lambda theta: np.stack([np.cos(theta), np.sin(theta)], axis=1) * RADIUS  # noqa: E731
         scalar = lambda values: np.array(values, dtype=np.float64)  # noqa: E731
         self._rows.append({
             "t": t, "wall_ns": wall_ns, "positions": poses[:, :2].copy(), "headings": heading(poses[:, 2]),
+            "follow": np.array([[*-poses[:, :2].mean(axis=0), 0.0]]),  # the world view's origin: the fleet's centre
             "mode_colours": np.array([AVOID_COLOURS.get(getattr(d, "avoid", None)) or MODE_COLOURS.get(m, MODE_COLOURS[None])
                                       for m, d in zip(modes, decisions)], dtype=np.uint8),
+            "labels": poses[labelled, :2], "frame_labels": frame(poses[labelled, :2]), "label_texts": texts,
+            "label_colours": self.colours[labelled],
             "predicted": predicted[have], "edges": np.stack([leader[:, :2], poses[self.followers, :2]], axis=1), "slots": slots,
             "frame_positions": frame(poses[:, :2]), "frame_headings": heading(poses[:, 2] - poses[self.root, 2]),
             "frame_predicted": frame(predicted[have].reshape(-1, 2)).reshape(-1, self.horizon + 1, 2), "frame_slots": frame(slots),
-            "errors/position": np.hypot(errors[:, 0], errors[:, 1]), "errors/heading": errors[:, 2],
+            "errors/position": position_error, "errors/heading": errors[:, 2],
             "formation/l": self.setpoints[:, 0] - errors[:, 3], "formation/eta": self.setpoints[:, 1] - errors[:, 4],
             "formation/l_setpoint": self.setpoints[:, 0], "formation/eta_setpoint": self.setpoints[:, 1],
             "inputs/v": u[:, 0], "inputs/w": u[:, 1],
             "inputs/v_limits": scalar(self.limits[0] if self.limits else (nan, nan)),
             "inputs/w_limits": scalar(self.limits[1] if self.limits else (nan, nan)),
-            "mpc/cost": scalar([nan if d is None or d.cost is None else d.cost for d in decisions]),
-            "mpc/solve_ms": scalar([nan if d is None or d.solve_ms is None else d.solve_ms for d in decisions]),
-            "bus/latency_ms": scalar([latency_ms.get(rid, nan) for rid in self.ids]),
-            "safety/separation": self._separation(poses),
-            "avoid/clearance": scalar([nan if d is None or d.clearance is None else d.clearance for d in decisions]),
+            "mpc/cost": cost, "mpc/log10_cost": np.log10(np.where(cost > 0, cost, nan)),
+            "mpc/solve_ms": solve_ms, "bus/latency_ms": latency,
+            "safety/separation": separation, "avoid/clearance": self._values(decisions, "clearance"),
+            **self._fleet(modes, u, position_error, np.abs(errors[:, 2]), separation, solve_ms, latency, have, final=k >= self.scenario.steps),
         })
         if len(self._rows) >= BATCH or time.monotonic() - self._flushed_at >= FLUSH_S:
             self.flush()
 
-    def _separation(self, poses: np.ndarray) -> np.ndarray:
-        """Per robot: the distance to the nearest other robot or obstacle minus their safety distance."""
+    @staticmethod
+    def _values(decisions: list, name: str) -> np.ndarray:
+        """(N,): a Decision field per robot, NaN where there is none."""
+        return np.array([math.nan if d is None or getattr(d, name) is None else getattr(d, name) for d in decisions], dtype=np.float64)
+
+    def _labels(self, position_error: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        """Beyond DISTINCT robots: the indices and texts of the labels shown at this step (the
+        roots, every k-th robot and the WORST followers by position error, with it)."""
+        if self.few:  # the roots, for the world's view
+            return self._labelled, [self.ids[j] for j in self._labelled]
+        finite = np.flatnonzero(np.isfinite(position_error))
+        worst = self.followers[finite[np.argsort(position_error[finite])[::-1][:WORST]]]
+        error = dict(zip(self.followers, position_error))
+        shown = np.union1d(self._labelled, worst)
+        return shown, [f"{self.ids[j]}: {error[j]:.1f}" if j in worst else self.ids[j] for j in shown]
+
+    def _fleet(self, modes, u, position_error, heading_error, separation, solve_ms, latency, have, final: bool) -> dict:
+        """The fleet/ values of one step (the final poses, which carry no decisions, have no shares)."""
+        def median_worst(values: np.ndarray) -> np.ndarray:
+            values = values[np.isfinite(values)]
+            return np.array([np.median(values), values.max()]) if len(values) else np.full(2, math.nan)
+
+        share = lambda mask, among: float(mask[among].mean()) if among.any() else math.nan  # noqa: E731
+        followers = ~self.is_root
+        deciding = have & np.isfinite(self._bounds[:, 0])
+        width = np.abs(self._bounds[:, [1, 1, 3, 3]] - self._bounds[:, [0, 0, 2, 2]])
+        at = np.abs(u[:, [0, 0, 1, 1]] - self._bounds) <= 1e-3 * width
+        finite = separation[np.isfinite(separation)]
+        if final:
+            followers = np.zeros_like(followers)
+        return {
+            "fleet/position_error": median_worst(position_error), "fleet/heading_error": median_worst(heading_error),
+            "fleet/in_terminal_set": np.array([share(np.array([m == "terminal" for m in modes]), followers)]),
+            "fleet/at_bound": np.array([share(at[:, b], deciding) for b in range(4)]),
+            "fleet/no_decision": np.array([share(~have, followers)]),
+            "fleet/closest": np.array([finite.min() if len(finite) else math.nan]),
+            "fleet/solve_ms": median_worst(solve_ms), "fleet/latency_ms": median_worst(latency),
+        }
+
+    def _separation(self, poses: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int, float]]]:
+        """Per robot: the distance to the nearest other robot or obstacle minus their safety
+        distance; and the pairs of robots closer than their safety distance, (i, j, gap), i < j."""
         xy = poses[:, :2]
         gap = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1)) - (self._radius[:, None] + self._radius[None, :])
         np.fill_diagonal(gap, np.inf)
+        close = np.argwhere(np.triu(gap < 0, 1))
+        pairs = [(int(i), int(j), float(gap[i, j])) for i, j in close]
         nearest = gap.min(axis=1) if len(xy) > 1 else np.full(len(xy), np.inf)
         if len(self._obstacles):
             to_obstacles = np.hypot(*(xy[:, None, :] - self._obstacles[None, :, :2]).transpose(2, 0, 1))
             nearest = np.minimum(nearest, (to_obstacles - self._obstacles[None, :, 2] - self._radius[:, None]).min(axis=1))
-        return np.where(np.isfinite(nearest), nearest, np.nan)
+        return np.where(np.isfinite(nearest), nearest, np.nan), pairs
 
     def _to_root_frame(self, poses: np.ndarray):
         x0, y0, theta = poses[self.root]
@@ -290,52 +315,18 @@ class Recording:
         rotation = np.array([[c, s], [-s, c]])
         return lambda points: (np.asarray(points) - (x0, y0)) @ rotation.T
 
-    def _note_events(self, t: float, modes: list, decisions: list) -> None:
-        """Mode switches (relaxed and fallback as warnings), first entry into X_f, robots that
-        stop or resume deciding, and new rejected messages, per robot."""
-        for j, (mode, decision) in enumerate(zip(modes, decisions)):
-            rid, before = self.ids[j], self._modes[j]
-            if decision is None and before is not None and self.scenario.robots[j].leader is not None:
-                self.event(f"robot {rid}: no decision (lost or late)", "WARN", t)
-            elif before is None and decision is not None and t > 0:
-                self.event(f"robot {rid}: deciding again ({mode})", "INFO", t)
-            elif mode != before and before is not None and mode is not None:
-                level = "WARN" if mode in ("relaxed", "fallback", "singular") else "INFO"
-                self.event(f"robot {rid}: {before} -> {mode}", level, t)
-            if mode == "terminal" and j not in self._entered:
-                self._entered.add(j)
-                self.event(f"robot {rid} enters X_f", "INFO", t)
-            if decision is not None:
-                self._note_avoidance(t, j, decision)
-            if decision is not None and decision.rejected:
-                total = sum(decision.rejected.values())
-                if total > self._rejected[j]:
-                    self.event(f"robot {rid} rejected {total - self._rejected[j]} messages ({decision.rejected})", "WARN", t)
-                    self._rejected[j] = total
-            self._modes[j] = mode if decision is not None or self.scenario.robots[j].leader is None else None
-
-    def _note_avoidance(self, t: float, j: int, decision) -> None:
-        """Avoidance: a robot starts giving way (a distance constraint binds), its plan intrudes
-        (relaxed: a warning), or it is clear again."""
-        now = "active" if decision.avoid == "active" else "relaxed" if decision.avoid == "relaxed" else "clear"
-        before, self._avoid[j] = self._avoid[j], now
-        if now == before:
-            return
-        rid, near = self.ids[j], ", ".join(decision.near) or "obstacles"
-        if now == "relaxed":
-            self.event(f"robot {rid}: avoidance relaxed, its plan comes {-decision.clearance:.2f} too close (near {near})", "WARN", t)
-        elif now == "active":
-            self.event(f"robot {rid} gives way (near {near})", "INFO", t)
-        else:
-            self.event(f"robot {rid}: clear again", "INFO", t)
-
     def flush(self) -> None:
         rows, self._rows = self._rows, []
-        events, self._events = self._events, []
+        events, self.milestones.events = self.milestones.events, []
+        switches, self.milestones.switches = self.milestones.switches, []
         self._flushed_at = time.monotonic()
         if events:
             rr.send_columns("events", indexes=[rr.TimeColumn("sim_time", duration=[e[0] for e in events])],
                             columns=rr.TextLog.columns(text=[e[1] for e in events], level=[e[2] for e in events]))
+        for rid in dict.fromkeys(s[0] for s in switches):
+            mine = [s for s in switches if s[0] == rid]
+            rr.send_columns(f"modes/{rid}", indexes=[rr.TimeColumn("sim_time", duration=[s[1] for s in mine])],
+                            columns=rr.TextLog.columns(text=[s[2] for s in mine], level=[s[3] for s in mine]))
         if not rows:
             return
         sim = np.array([r["t"] for r in rows])
@@ -358,10 +349,17 @@ class Recording:
             send(f"{group}/robots", rr.Arrows2D.columns(origins=positions, vectors=stacked(f"{prefix}headings")[0]), n)
             send(f"{group}/bodies", rr.Ellipses2D.columns(centers=positions, half_sizes=np.tile(self.rings, (len(rows), 1)),
                                                           colors=rings), n)
+            send(f"{group}/dots", rr.Points2D.columns(positions=positions), n)
+            labels, n_labels = stacked(f"{prefix}labels")
+            if group == "map" or not self.few:  # (up to DISTINCT robots the root's frame labels every arrow)
+                send(f"{group}/labels", rr.Points2D.columns(positions=labels, labels=[t for r in rows for t in r["label_texts"]],
+                                                            colors=stacked("label_colours")[0]), n_labels)
             strips, n = stacked(f"{prefix}predicted")
             send(f"{group}/predicted", rr.LineStrips2D.columns(strips=strips), n)
             slots, n = stacked(f"{prefix}slots")
             send(f"{group}/slots", rr.Points2D.columns(positions=slots), n)
+        follow, n = stacked("follow")
+        send("map", rr.Transform3D.columns(translation=follow), n)
         positions, n = stacked("positions")
         send("map/trail", rr.Points2D.columns(positions=positions), n)
         edges, n = stacked("edges")
