@@ -111,8 +111,9 @@ def test_the_web_viewer_shows_every_robot_at_the_start_middle_and_end(chain_run)
     # measured on a rendered viewer: 17 to 100 pixels per robot in the world view at these
     # times (its dot, its trail, its predicted path); a blank or loading viewer has 0 of each
 
-    def ready(png):
-        return all(n >= 10 for n in colour_pixels(png, colours, WORLD_VIEW))
+    def ready(png):  # drawn: the robots in the world view and the followers' lines in the plots
+        return (all(n >= 10 for n in colour_pixels(png, colours, WORLD_VIEW))
+                and all(n >= 50 for n in colour_pixels(png, colours[1:], PLOTS_AREA)))
 
     shots = screenshots(chain_run / "run.rrd", chain_run / "viewer.png", (free_port(), free_port(), free_port()), ready=ready,
                         times=(0.0, 30.0))  # and the end, where the viewer opens
@@ -134,22 +135,23 @@ def test_a_64_robot_recording_reads_at_fleet_level(tmp_path):
     from protocol.scenario import dumps
 
     scenario_file = tmp_path / "chain64.toml"
-    scenario_file.write_text(dumps(_chain(64, 20.0)))
+    scenario_file.write_text(dumps(_chain(64, 15.0)))
     rrd = tmp_path / "run.rrd"
     result = subprocess.run([*FLEET, "run", str(scenario_file), "--in-process", "--record", str(rrd)], capture_output=True,
                             text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     events = read_events(rrd)
-    assert len(events) <= 3 * 64, len(events)  # (118 for this run: 63 entries into X_f, 53 relaxed streaks, all in X_f, done)
+    assert len(events) <= 3 * 64, len(events)  # (118: 63 entries into X_f, 53 relaxed streaks, all in X_f, done)
     assert any(e == "all 63 followers in X_f" for e in events)
     colours = robot_colours(load(scenario_file))
     sampled = colours[::7].astype(int).tolist() + [colours[-1].tolist()]
     fleet_colours = np.array([(31, 119, 180), (214, 39, 40), (44, 160, 44)])  # median, worst, in X_f
 
-    def ready(png):
-        return all(n >= 3 for n in colour_pixels(png, np.array(sampled), WORLD_VIEW, tolerance=8))
+    def ready(png):  # drawn: the sampled robots in the world view and the fleet's lines in the plots
+        return (all(n >= 3 for n in colour_pixels(png, np.array(sampled), WORLD_VIEW, tolerance=8))
+                and all(n >= 100 for n in colour_pixels(png, fleet_colours, PLOTS_AREA)))
 
-    shots = screenshots(rrd, tmp_path / "viewer64.png", (free_port(), free_port(), free_port()), ready=ready, times=(0.0, 10.0))
+    shots = screenshots(rrd, tmp_path / "viewer64.png", (free_port(), free_port(), free_port()), ready=ready, times=(0.0, 7.5))
     for shot in shots:
         png = shot.read_bytes()
         found = colour_pixels(png, np.array(sampled), WORLD_VIEW, tolerance=8)

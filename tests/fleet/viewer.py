@@ -69,7 +69,7 @@ def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, tim
         def shoot(path: Path, at: float | None, deadline: float) -> None:
             while True:
                 if at is None:
-                    time.sleep(2.0)
+                    time.sleep(6.0)  # loading (measured 9-15 s from the start): a screenshot before it is drawn costs a frame for nothing
                 else:
                     _set_time(call, at)  # (and waits for the viewer to draw)
                 png = base64.b64decode(call("Page.captureScreenshot", format="png")["result"]["data"])
