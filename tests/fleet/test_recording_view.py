@@ -108,7 +108,7 @@ def test_the_web_viewer_shows_every_robot_at_the_start_middle_and_end(chain_run)
     the end (where the viewer opens), 0 and 30 s of the demo's chain: each of the five robots' colours in the world view (a
     blank or loading viewer has none of them), and the followers' plots drawn in their colours."""
     colours = robot_colours(load(scenario_path("paper-c-chain5")))
-    # measured on a rendered viewer: 17 to 100 pixels per robot in the world view at these
+    # measured on a rendered viewer: 32 to 205 pixels per robot in the world view at these
     # times (its dot, its trail, its predicted path); a blank or loading viewer has 0 of each
 
     def ready(png):  # drawn: the robots in the world view and the followers' lines in the plots
