@@ -271,17 +271,20 @@ class Scenario:
                 other for other in self._ranked[n + 1:] if self.robot(other).avoid is not None)
         return out
 
+    def depth(self, robot_id: str) -> int:
+        """robot_id's depth in its formation: a root 0, its followers 1, ..."""
+        leader = self.robot(robot_id).leader
+        return 0 if leader is None else 1 + self.depth(leader)
+
+    def root_of(self, robot_id: str) -> str:
+        """The root of robot_id's formation."""
+        leader = self.robot(robot_id).leader
+        return robot_id if leader is None else self.root_of(leader)
+
     @functools.cached_property
     def _ranked(self) -> tuple[str, ...]:
-        def depth(rid):
-            leader = self.robot(rid).leader
-            return 0 if leader is None else 1 + depth(leader)
-
-        def root(rid):
-            leader = self.robot(rid).leader
-            return rid if leader is None else root(leader)
         order = {r.id: n for n, r in enumerate(self.robots)}
-        return tuple(sorted(order, key=lambda rid: (order[root(rid)], depth(rid), order[rid])))
+        return tuple(sorted(order, key=lambda rid: (order[self.root_of(rid)], self.depth(rid), order[rid])))
 
     def sensing_reach(self, robot_id: str) -> float | None:
         """How far the world measures other robots for robot_id (its Pose's `measured`): the

@@ -51,7 +51,6 @@ CONTROL_PLOTS = (
     ("solve time (ms)", ("mpc/solve_ms",)),
     ("command latency (ms)", ("bus/latency_ms",)),
 )
-PLOTS = ERROR_PLOTS + CONTROL_PLOTS  # one line per robot
 AVOID_PLOT = ("predicted clearance of the plan", ("avoid/clearance",))  # in "errors", when a robot avoids
 LEGEND_PLOT = "v and U"  # the legend goes on a plot that has every robot, the root included
 MARGIN = 25.0  # around what a view frames, in the paper's units (scaled with the safety radius)
@@ -97,14 +96,9 @@ def nominal_positions(scenario: Scenario, samples: int = 100) -> np.ndarray:
     nominal slots carried along its root's path (the first instant: the actual starts)."""
     slots = nominal_slots(scenario)
     steps = np.unique(np.linspace(0, scenario.steps, samples + 1).round().astype(int))
-    leader = {r.id: r.leader for r in scenario.robots}
-
-    def root_of(rid: str) -> str:
-        return rid if leader[rid] is None else root_of(leader[rid])
-
     out = np.empty((len(steps), len(slots), 2))
     for root in scenario.graph.roots:
-        members = [n for n, r in enumerate(scenario.robots) if root_of(r.id) == root]
+        members = [n for n, r in enumerate(scenario.robots) if scenario.root_of(r.id) == root]
         x0, y0, theta0 = scenario.robot(root).pose
         c, s = math.cos(theta0), math.sin(theta0)
         offsets = (slots[members] - (x0, y0)) @ np.array([[c, -s], [s, c]])  # in the root's frame at the start

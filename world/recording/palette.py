@@ -22,16 +22,6 @@ PLASMA = np.array([(13, 8, 135), (70, 3, 159), (114, 1, 168), (154, 22, 159), (1
                    (235, 118, 85), (250, 156, 60), (253, 198, 39)], dtype=np.float64)  # plasma(0 .. 0.88)
 
 
-def depths(scenario: Scenario) -> np.ndarray:
-    """(N,) int: each robot's depth in its formation (a root 0, its followers 1, ...), scenario order."""
-    leader = {r.id: r.leader for r in scenario.robots}
-
-    def depth(rid: str) -> int:
-        return 0 if leader[rid] is None else 1 + depth(leader[rid])
-
-    return np.array([depth(r.id) for r in scenario.robots], dtype=int)
-
-
 def by_depth(fraction: np.ndarray) -> np.ndarray:
     """(n, 3) uint8: the colormap at each fraction in [0, 1]."""
     x = np.clip(np.asarray(fraction, dtype=np.float64), 0.0, 1.0) * (len(PLASMA) - 1)
@@ -45,5 +35,5 @@ def robot_colours(scenario: Scenario) -> np.ndarray:
     n = len(scenario.robots)
     if n <= DISTINCT:
         return np.array([PALETTE[i % len(PALETTE)] for i in range(n)], dtype=np.uint8)
-    d = depths(scenario)
+    d = np.array([scenario.depth(r.id) for r in scenario.robots])
     return by_depth(d / max(1, d.max()))
