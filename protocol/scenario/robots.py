@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from typing import Any
 
 from agents.avoidance import AvoidParams
@@ -191,7 +192,11 @@ def _script(value: Any, field: str, limits: InputBounds | None) -> tuple[Segment
 
 def robot_config(raw: Any, index: int, defaults: dict, dt: float) -> RobotConfig:
     table = as_table(raw, f"robots[{index}]")
-    rid = as_string(require(table, "id", f"robots[{index}].id"), f"robots[{index}].id")
+    # interned: msgpack interns every map key it decodes (the messages' maps are keyed by robot id);
+    # with no interned id alive, each decoded key enters CPython's interned-string table and leaves
+    # it when the message dies, and the table, which never shrinks, fills with the dead entries
+    # until it resizes: a one-off +3.75 MB step ~5 min into an N = 32 recorder (docs/performance.md)
+    rid = sys.intern(as_string(require(table, "id", f"robots[{index}].id"), f"robots[{index}].id"))
     if not NAME.match(rid):
         raise ScenarioError(f"robots[{index}].id", f"{rid!r} must be 1-64 characters of A-Z a-z 0-9 _ - (it names Zenoh keys)")
     where = f"robots.{rid}"
@@ -201,7 +206,7 @@ def robot_config(raw: Any, index: int, defaults: dict, dt: float) -> RobotConfig
     if controller not in CONTROLLERS:
         raise ScenarioError(f"{where}.controller", f"must be one of {', '.join(CONTROLLERS)}, got {controller!r}")
     limits = _limits(defaults, table, where)
-    leader = as_string(table["leader"], f"{where}.leader") if "leader" in table else None
+    leader = sys.intern(as_string(table["leader"], f"{where}.leader")) if "leader" in table else None
 
     setpoint = _setpoint(table, where)
     script, route = _script_or_route(table, where, controller=controller, leader=leader, setpoint=setpoint, limits=limits)

@@ -150,6 +150,25 @@ def test_dumps_round_trips_the_shipped_scenarios():
         assert tomllib.loads(dumps(raw)) == raw, name
 
 
+def test_robot_ids_are_interned_so_decoded_message_keys_do_not_churn_the_interned_table():
+    """msgpack interns every map key it decodes; a key equal to an interned string alive in the
+    process is replaced by it, any other one enters CPython's interned-string table and leaves it
+    again, and the table fills with dead entries until it resizes (docs/performance.md, Soak)."""
+    import sys
+
+    import msgpack
+
+    from bench.bench_fleet import chain_scenario
+
+    scenario = parse(tomllib.loads(dumps(chain_scenario(12, 1.0))))  # ids "1" to "12", as a TOML file gives them
+    for robot in scenario.robots:
+        assert sys.intern(robot.id) is robot.id
+        assert robot.leader is None or sys.intern(robot.leader) is robot.leader
+    decoded = msgpack.unpackb(msgpack.packb({r.id: 0.0 for r in scenario.robots}), raw=False, strict_map_key=True)
+    assert [key for key in decoded] == [r.id for r in scenario.robots]
+    assert all(key is robot.id for key, robot in zip(decoded, scenario.robots))  # the scenario's own strings
+
+
 def test_not_toml_and_missing_file_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[scenario\n")
