@@ -12,6 +12,9 @@
     fleet agent  SCENARIO --connect ENDPOINT --run RUN --robot ID [--mode ...]
     fleet record SCENARIO --connect ENDPOINT --run RUN --out PATH
     fleet ros2-sim SCENARIO [--robot ID ...]     simulated ROS 2 robots for a scenario's [plant] kind = "ros2"
+    fleet run SCENARIO ... --live | --view        also serve its recording live (--view: and open a viewer on it)
+    fleet view RUN_DIR [--web PORT]              a viewer on a run served live
+    fleet ctl RUN_DIR status                     a running fleet: each robot's mode, errors, leader, liveness
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
     fleet montecarlo SCENARIO [--trials M] [--seed S] [--offset R] [--heading A] [--workers W] [--out DIR]
     fleet encounters SCENARIO [--trials M] [--seed S] [--angles A B] [--offset D] [--workers W] [--out DIR]
@@ -80,6 +83,8 @@ def _run_parsers(sub) -> None:
     run.add_argument("--summary", type=Path, help="summary JSON path (default RUN_DIR/summary.json)")
     run.add_argument("--run-dir", type=Path, help="run directory (default runs/<scenario>-<timestamp>-<id>/)")
     run.add_argument("--quiet", action="store_true", help="print no progress")
+    run.add_argument("--live", action="store_true", help="serve the recording live on loopback, for `fleet view RUN_DIR`")
+    run.add_argument("--view", action="store_true", help="--live, and open a viewer on it now")
     run.add_argument("--insecure", action="store_true", help="no authentication or access control on the router")
     run.add_argument("--tls", action="store_true", help="the router listens on mutual TLS with a per-run CA")
     run.add_argument("--place", action="append", default=[], metavar="HOST=ID,ID,...",
@@ -121,6 +126,10 @@ def _piece_parsers(sub) -> None:
     _scenario_args(record)
     _bus_args(record)
     record.add_argument("--out", type=Path, required=True)
+    record.add_argument("--live", metavar="URL", help="also stream the recording to this live view's server (rerun+http://...)")
+    live = sub.add_parser("live-server", help="a run's live view: Rerun's gRPC server on a loopback port (world/recording/live.py)")
+    live.add_argument("--port", type=int, required=True)
+    live.add_argument("--memory", default=None, help="what it keeps for late viewers (default 1GiB)")
     sim = sub.add_parser("ros2-sim", help="simulated ROS 2 robots: cmd_vel in, odom out (world/ros2/sim.py)")
     _scenario_args(sim)
     sim.add_argument("--robot", action="append", default=[], help="simulate only this robot (repeatable; default all)")
@@ -150,6 +159,12 @@ def _analysis_parsers(sub) -> None:
     enc.add_argument("--speeds", type=float, nargs=2, metavar=("LO", "HI"), help="its root's speed (default: its own +-10%%)")
     enc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     enc.add_argument("--out", type=Path, help="output directory (default runs/encounters-<scenario>-seed<S>/)")
+    ctl = sub.add_parser("ctl", help="a running fleet: status (each robot's mode, errors, leader, liveness)")
+    ctl.add_argument("run_dir", type=Path)
+    ctl.add_argument("action", choices=["status"])
+    view = sub.add_parser("view", help="a viewer on a run served live (fleet run --live)")
+    view.add_argument("run_dir", type=Path)
+    view.add_argument("--web", type=int, metavar="PORT", help="serve the web viewer on this loopback port instead, for a browser")
     compare = sub.add_parser("compare", help="are two runs' commands and final poses identical?")
     compare.add_argument("summaries", type=Path, nargs=2)
 
@@ -195,6 +210,8 @@ def _terminal_set_line(robot, dt: float) -> str:
 def cmd_run(args) -> int:
     scenario = load(args.scenario, args.overrides)
     if args.in_process:
+        if args.live or args.view:
+            return _usage("fleet run: --live and --view serve a fleet's recorder; the in-process runner writes its recording at the end")
         return _in_process(args, scenario)
     if not args.rtf > 0:
         return _usage("fleet run: --rtf must be > 0")
@@ -214,6 +231,9 @@ def cmd_run(args) -> int:
         return _usage("fleet run: --listen ENDPOINT is needed to place pieces on other hosts (where they reach this host)")
     if scenario.placement and args.insecure:
         return _usage("fleet run: --insecure cannot place pieces on other hosts (their channel needs the host keys)")
+    if (args.live or args.view) and scenario.host_of("recorder") is not None:
+        return _usage("fleet run: --live and --view need the recorder on this host (placement.recorder): the live view "
+                      "listens on loopback only, having no credentials")
     if args.listen and not _endpoint_ok(args.listen):
         return _usage(f"fleet run: --listen {args.listen!r} must be tcp/ADDRESS:PORT or tls/ADDRESS:PORT")
     if args.listen and args.tls != args.listen.startswith("tls/"):
@@ -224,7 +244,8 @@ def cmd_run(args) -> int:
     try:
         return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
                          rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
-                         secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys, ros2_sim=args.ros2_sim)
+                         secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys, ros2_sim=args.ros2_sim,
+                         live=args.live or args.view, view=args.view)
     except HostKeyError as error:
         return _usage(f"fleet run: {error}")
 
@@ -303,6 +324,24 @@ def cmd_piece(args) -> int:
         if unknown := [r for r in args.robot if r not in {x.id for x in scenario.robots}]:
             return _usage(f"fleet ros2-sim: --robot {unknown[0]!r} is not a robot of {scenario.name}")
     return run_piece(args, scenario)
+
+
+def cmd_ctl(args) -> int:
+    from launch.local.status import status
+
+    return status(args.run_dir)
+
+
+def cmd_view(args) -> int:
+    from launch.local.live import view
+
+    return view(args.run_dir, args.web)
+
+
+def cmd_live_server(args) -> int:
+    from launch.local.live import serve
+
+    return serve(args.port, args.memory)
 
 
 def cmd_keys(args) -> int:
@@ -440,7 +479,7 @@ def cmd_encounters(args) -> int:
 
 COMMANDS = {"check": cmd_check, "run": cmd_run, "keys": cmd_keys, "host": cmd_host, "router": cmd_piece, "world": cmd_piece,
             "agent": cmd_piece, "record": cmd_piece, "ros2-sim": cmd_piece, "list": cmd_list, "figures": cmd_figures, "montecarlo": cmd_montecarlo, "encounters": cmd_encounters,
-            "compare": cmd_compare}
+            "compare": cmd_compare, "view": cmd_view, "live-server": cmd_live_server, "ctl": cmd_ctl}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -131,6 +131,6 @@ def _agent(args, scenario, *, session, keys, log, stop) -> int:
 def _record(args, scenario, *, session, keys, log, stop) -> int:
     from world.recording.recorder import Recorder
 
-    outcome = Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out), stop=stop).run()
+    outcome = Recorder(scenario=scenario, keys=keys, session=session, log=log, path=str(args.out), stop=stop, live=args.live).run()
     log.info("recording %s closed (%s)", args.out, outcome)
     return 0

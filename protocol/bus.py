@@ -61,6 +61,17 @@ def client_session(connect: str, auth: tuple[str, str] | None = None, tls: dict 
     return zenoh.open(config)
 
 
+def observer_session(config: str | None, router: str, timeout: float = CONNECT_TIMEOUT_S) -> zenoh.Session:
+    """A session of a run's router as its observer: `config` is the run's observer.json5 (its
+    credentials, subscribe-only), None for an --insecure run (plain client of `router`);
+    ConnectError after `timeout` seconds if the router is not there."""
+    if config is None:
+        return client_session(router, timeout=timeout)
+    base = zenoh.Config.from_file(config)
+    base.insert_json5("connect/timeout_ms", json.dumps(int(timeout * 1000)))
+    return zenoh.open(base)
+
+
 def router_session(listen: list[str], base: str | None = None) -> zenoh.Session:
     """A Zenoh router (a session in router mode) listening on `listen`; `base`: a json5
     configuration (authentication, access control) to which the endpoints are added."""

@@ -22,6 +22,7 @@ from pathlib import Path
 from launch.analysis.summary import format_summary
 from launch.hosts.keys import default_key_dir, load_keys
 from launch.hosts.remote import RemoteHost, host_files
+from launch.local.live import open_viewer
 from launch.local.observer import BusRecord
 from launch.local.report import fleet_summary, format_hosts, hosts_summary, json_default, write_trace
 from launch.local.supervisor import Supervisor, free_port, wait_for_port
@@ -32,6 +33,8 @@ from protocol.bus import client_session
 from protocol.keys import HostKeys, Keys
 from protocol.lifecycle import Stop, install_stop_handlers, instance_id, process_logger, settle_memory
 from protocol.scenario import Scenario
+from world.recording.live import port_of
+from world.recording.live import url as live_url
 
 
 @dataclasses.dataclass
@@ -57,6 +60,8 @@ class Launch:
     security: Security | None
     router_config: Path | None
     ros2_sim: bool = False
+    live: str | None = None  # the live view's server (world/recording/live.py), if the run is served live
+    view: bool = False  # and a viewer opened on it
 
     @property
     def keys(self) -> Keys:
@@ -87,9 +92,11 @@ class Launch:
 
 def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], mode: str, rtf: float,
               run_dir: Path | None, record: Path | None, summary_path: Path | None, quiet: bool, secure: bool = True,
-              tls: bool = False, listen: str | None = None, key_dir: Path | None = None, ros2_sim: bool = False) -> int:
+              tls: bool = False, listen: str | None = None, key_dir: Path | None = None, ros2_sim: bool = False,
+              live: bool = False, view: bool = False) -> int:
     """`listen` (tcp/ADDR:PORT or tls/...): the endpoint other hosts reach this host's router at,
-    needed when the scenario places pieces on other hosts; `key_dir`: their host keys."""
+    needed when the scenario places pieces on other hosts; `key_dir`: their host keys; `live`:
+    serve the recording live (`view`: and open a viewer on it: launch/local/live.py)."""
     placement = {host: list(pieces) for host, pieces in scenario.placement}
     host_keys = load_keys(key_dir or default_key_dir(), list(placement)) if placement else {}  # (before anything is made)
     log = process_logger("launcher")
@@ -98,6 +105,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
                       summary_path=summary_path, secure=secure, tls=tls, listen=listen, key_dir=key_dir,
                       placement=placement, host_keys=host_keys)
     launch.ros2_sim = ros2_sim
+    launch.live, launch.view = (live_url(free_port()) if live or view else None), view
     supervisor = Supervisor(launch.run_dir)
     print(f"run {launch.run_id}: {len(scenario.robots)} robots, {mode}, router {launch.endpoint}{' and ' + listen if listen else ''}, "
           f"run directory {launch.run_dir}", file=sys.stderr)
@@ -155,6 +163,10 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
                                          *(["--ignore-stop"] if "router" in scenario.faults.ignore_stop else [])])
     if not wait_for_port(launch.port, 20.0):
         raise RuntimeError(f"the router did not open {launch.endpoint} (see {router.log_path})")
+    if launch.live:
+        server = supervisor.start("live", ["live-server", "--port", str(port_of(launch.live))])
+        if not wait_for_port(port_of(launch.live), 20.0):
+            raise RuntimeError(f"the live view's server did not open {launch.live} (see {server.log_path})")
     _write_run_info(launch)
     supervisor.start_spawner(launch.scenario_path, launch.overrides)  # it imports and builds while the recorder starts
     credentials = read_credentials(launch.security.credentials["launcher"]) if launch.security else None
@@ -165,8 +177,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
                 launcher_token = session.liveliness().declare_token(HostKeys.launcher(instance_id()))  # noqa: F841 (held)
                 for host, pieces in launch.placement.items():
                     hosts[host] = supervisor.hosts[host] = _open_host(host, launch, session, log, pieces=pieces)
-            args, host = launch.piece("recorder", ["record", "--out", launch.here("recorder", str(launch.record), "{run}/run.rrd")],
-                                      "recorder")
+            args, host = launch.piece("recorder", ["record", "--out", launch.here("recorder", str(launch.record), "{run}/run.rrd"),
+                                                   *(["--live", launch.live] if launch.live else [])], "recorder")
             recorder = supervisor.start("recorder", args, host=host)
             if launch.ros2_sim:  # the robots first: the world waits for their odometry
                 supervisor.start("ros2-sim", ["ros2-sim", launch.scenario_path, *(a for o in launch.overrides for a in ("--set", o))],
@@ -182,6 +194,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
             world = supervisor.start("world", args, fork=True, host=host)
             if launch.placement:
                 _print_placement(scenario, hosts)
+            if launch.view:
+                open_viewer(launch.run_dir, launch.live)
             settle_memory()
             outcome = watch.run(world)
             if outcome == "done":
@@ -206,7 +220,8 @@ def _write_run_info(launch: Launch) -> None:
     run_info = {"run": launch.run_id, "router": launch.endpoint, "listen": launch.listen, "scenario": launch.scenario.name,
                 "scenario_path": str(Path(launch.scenario_path).resolve()), "overrides": list(launch.overrides),
                 "mode": launch.mode, "secure": security is not None,
-                "observer": str(security.observer_config) if security else None, "placement": launch.placement}
+                "observer": str(security.observer_config) if security else None, "placement": launch.placement,
+                "live": launch.live}
     partial = launch.run_dir / "run.json.partial"
     partial.write_text(json.dumps(run_info) + "\n")
     os.replace(partial, launch.run_dir / "run.json")
@@ -250,7 +265,7 @@ def _report(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch
     return 0 if ok else 1
 
 
-INFRASTRUCTURE = ("router", "spawner")  # carry the run, produce nothing of it: a hang of theirs at close is not the run's
+INFRASTRUCTURE = ("router", "spawner", "live")  # carry the run, produce nothing of it: a hang of theirs at close is not the run's
 
 
 def _run_id(scenario: Scenario) -> str:
@@ -297,8 +312,9 @@ def _teardown(supervisor: Supervisor, *, router: bool = True) -> None:
     itself, then (unless router=False) the router, which carried their traffic. Children that
     have ended already are skipped, so this may be called again."""
     children = supervisor.children
-    supervisor.stop([c for c in children if c.name not in ("recorder", "router", "spawner")], grace=1.5)
+    supervisor.stop([c for c in children if c.name not in ("recorder", "router", "spawner", "live")], grace=1.5)
     supervisor.stop([c for c in children if c.name in ("recorder", "spawner")], grace=1.5)
+    supervisor.stop([c for c in children if c.name == "live"], grace=1.5)  # after the recorder: it has sent everything
     if router:
         # a router takes ~0.27 s to close even when idle (measured): 1.2 s lets its own 1 s
         # watchdog act before the SIGKILL would count it as failed

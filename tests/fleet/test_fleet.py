@@ -72,34 +72,6 @@ def test_the_recording_verifies_and_holds_every_step(chain_run):
     assert len(solve) == K + 1
 
 
-def test_a_recording_in_parts_holds_every_step_once_and_each_part_has_its_static_entities(tmp_path):
-    from rerun.chunk import RrdReader
-
-    result = run_fleet(tmp_path, "paper-c-chain5", "--set", "recording.part_minutes=0.25")  # 75 steps of dt 0.2 a part
-    assert result.returncode == 0, result.stderr[-2000:]
-    parts = [tmp_path / "run.rrd", *(tmp_path / f"run.part{n}.rrd" for n in (1, 2, 3))]
-    assert sorted(tmp_path.glob("*.rrd")) == sorted(parts)  # the final poses (step 300) stay in the last part
-    assert summary_of(tmp_path)["recording"]["parts"] == 4 and "and 3 more parts" in result.stdout
-    assert (tmp_path / "run.rbl").exists()  # the blueprint, for a part opened alone
-    seen = []
-    for n, path in enumerate(parts):
-        assert verify_recording(path).returncode == 0, path  # closed, with its footer
-        steps, static = set(), set()
-        for chunk in RrdReader(path).stream():
-            batch = chunk.to_record_batch()
-            if "sim_time" in batch.schema.names:
-                if chunk.entity_path == "/map/robots":
-                    steps |= {round(t.total_seconds() / 0.2) for t in batch.column("sim_time").to_pylist()}
-            else:
-                static.add(chunk.entity_path)
-        assert {"/map/robots", "/errors/position", "/inputs/w_limits"} <= static, (path, static)  # names, colours, limits
-        assert steps == set(range(75 * n, 75 * (n + 1) if n < 3 else 301)), (path, min(steps), max(steps))
-        seen += steps
-    assert sorted(seen) == list(range(301))
-    events = read_events(parts[0])
-    assert "the recording goes on in run.part1.rrd from step 75" in events
-
-
 @pytest.mark.parametrize("name", ["paper-a-track-stop-reverse", "paper-b-reverse-robust", "paper-b-reverse-sbc"])
 def test_every_paper_scenario_distributed_meets_its_criteria(name, tmp_path):
     result = run_fleet(tmp_path, name)

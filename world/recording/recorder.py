@@ -41,8 +41,10 @@ class Recorder:
     LAG = 10  # steps: a step still incomplete when the poses of k + LAG are in is logged as it is
     TICK = 0.05  # s between reads of the bus
 
-    def __init__(self, *, scenario: Scenario, keys: Keys, session, log: logging.Logger, path: str, stop: StopFlag | None = None):
+    def __init__(self, *, scenario: Scenario, keys: Keys, session, log: logging.Logger, path: str, stop: StopFlag | None = None,
+                 live: str | None = None):
         self.scenario, self.keys, self.session, self.log, self.path = scenario, keys, session, log, path
+        self.live = live  # the live view's server, or None (world/recording/live.py)
         self.stop = stop or StopFlag()  # set by the signal handler: rerun swallows exceptions raised inside its calls
         self.ids = tuple(r.id for r in scenario.robots)
         self.rejections = Rejections(log)
@@ -138,7 +140,7 @@ class Recorder:
     def run(self) -> str:
         """Record until the run is done or aborted (its outcome) or a stop signal (raises Stop)."""
         self.stop.check()  # stopped before the recording began: no file
-        self.recording = Recording(self.scenario, self.path, recording_id=self.keys.run)
+        self.recording = Recording(self.scenario, self.path, recording_id=self.keys.run, live=self.live)
         self.recording.event(f"run {self.keys.run}: scenario {self.scenario.name}, {len(self.ids)} robots", t=0.0)
         for key in (self.keys.clock, self.keys.poses, self.keys.all_decisions):
             self.tap.subscribe(self.session, key)

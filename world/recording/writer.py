@@ -41,6 +41,9 @@ what returns it. The blueprint goes into run.rrd only, and once into run.rbl bes
 run.rbl run.part3.rrd` opens a later part alone with it): every blueprint sent to a file sink
 keeps ~1.4 MB of the SDK's memory for good (docs/recording.md, measured).
 
+Live: with a live view (live.py), every batch also goes to its server, as one stream over all the
+parts, and a batch goes out at least every LIVE_FLUSH_S, so that a viewer lags the run by about that.
+
 Cost (measured, docs/performance.md): one rr.log per entity and step costs 25-850 us from
 Python; columns with numpy partition lengths cost ~20 us per entity and step. Memory: every
 chunk written adds an entry to the index that rerun keeps for the file's footer (~1-2 KB), so
@@ -76,6 +79,7 @@ WORST = 3  # robots labelled with their position error, at every step
 NEUTRAL = (120, 120, 120)  # bounds of U and set points: not a robot's colour
 BATCH = 100  # steps per send_columns, at most ...
 FLUSH_S = 10.0  # ... and at most this many seconds of wall time
+LIVE_FLUSH_S = 1.0  # ... or this many, when a live view is watching (more chunks: docs/recording.md, Live view)
 AVOID_COLOURS = {"active": (255, 170, 0), "relaxed": (230, 20, 20)}  # a robot's ring while it gives way / intrudes
 FLEET_SERIES = {  # entity: (series names, colours)
     "fleet/position_error": (("median", "worst"), ((31, 119, 180), (214, 39, 40))),
@@ -98,8 +102,9 @@ class Recording:
               "formation/eta_setpoint", "inputs/v", "inputs/w", "inputs/v_limits", "inputs/w_limits", "mpc/cost",
               "mpc/log10_cost", "mpc/solve_ms", "bus/latency_ms", "safety/separation", "avoid/clearance", *FLEET_SERIES)
 
-    def __init__(self, scenario: Scenario, path: str, recording_id: str):
+    def __init__(self, scenario: Scenario, path: str, recording_id: str, live: str | None = None):
         self.scenario = scenario
+        self.live = live  # the live view's server (live.py): every batch goes there too
         self.path, self.parts = path, [path]
         self.ids = tuple(r.id for r in scenario.robots)
         self.index = {rid: n for n, rid in enumerate(self.ids)}
@@ -130,7 +135,7 @@ class Recording:
         self.milestones = Milestones(self.ids, self.is_root)
         self._last_t = 0.0
         rr.init(APPLICATION, recording_id=recording_id)
-        rr.save(path, default_blueprint=blueprint(scenario))
+        rr.set_sinks(*self._sinks(path), default_blueprint=blueprint(scenario))
         self._log_static()
         self._rows: list[dict] = []
         self._flushed_at = time.monotonic()
@@ -184,12 +189,17 @@ class Recording:
         self.flush()
         if len(self.parts) == 1:
             blueprint(self.scenario).save(APPLICATION, f"{stem}.rbl" if dot else f"{self.path}.rbl")
-        rr.save(path)  # replaces the file sink: the old file gets its footer (no blueprint: see the module's doc)
+        rr.set_sinks(*self._sinks(path))  # the old file gets its footer (no blueprint: see the module's doc)
         self.parts.append(path)
         self._log_static()
         self.event(f"part {len(self.parts) - 1} of the recording: steps from {k} (the earlier ones in "
                    f"{self.parts[-2].rsplit('/', 1)[-1]})", t=k * self.scenario.dt)
         return path
+
+    def _sinks(self, path: str) -> tuple:
+        """The file being written, and the live view's server if the run is served live (a client
+        sink: it reconnects to the same server at every part, and what the server serves stays whole)."""
+        return (rr.FileSink(path), *([rr.GrpcSink(self.live)] if self.live else []))
 
     def event(self, text: str, level: str = "INFO", t: float | None = None) -> None:
         """An event at sim time t (default: the newest step added), written with the next batch."""
@@ -253,7 +263,7 @@ class Recording:
             "safety/separation": separation, "avoid/clearance": self._values(decisions, "clearance"),
             **self._fleet(modes, u, position_error, np.abs(errors[:, 2]), separation, solve_ms, latency, have, final=k >= self.scenario.steps),
         })
-        if len(self._rows) >= BATCH or time.monotonic() - self._flushed_at >= FLUSH_S:
+        if len(self._rows) >= BATCH or time.monotonic() - self._flushed_at >= (LIVE_FLUSH_S if self.live else FLUSH_S):
             self.flush()
 
     @staticmethod
