@@ -1,6 +1,6 @@
 """A long real-time run, for memory growth and rare late commands: `make soak`.
 
-    python -m bench.soak [--robots 32] [--minutes 10] [--part-minutes 1]
+    python -m bench.soak [--robots 32] [--minutes 10] [--part-minutes 1] [--live]
 
 bench-fleet's chain of N robots (its leader's script repeated; dt = 0.1, recorder and access control on) runs in real time
 through `fleet run` for the given time; the run directory is kept (runs/soak-<time>/). The
@@ -15,7 +15,8 @@ a new part returns it, so the part's length bounds it; the recorder is judged by
 peak in the last third of the run against its peak in the first) and its bound is printed. It
 exits 1 unless there is no late or missing command, no other process rose more than 1 MB above
 its size after the first minute, the recorder's trend is under 1 MB, and no world step after
-start-up took more than 20 ms of CPU.
+start-up took more than 20 ms of CPU. With --live, the live view's server is printed and not
+judged: it keeps the whole stream for viewers that attach late, up to its memory limit.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def main(argv=None) -> int:
     parser.add_argument("--robots", type=int, default=32)
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--part-minutes", type=float, default=1.0, help="recording.part_minutes (0: one file)")
+    parser.add_argument("--live", action="store_true", help="serve the recording live (fleet run --live): its server's cost")
     args = parser.parse_args(argv)
     run_dir = Path("runs") / f"soak-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir.mkdir(parents=True)
@@ -52,7 +54,7 @@ def main(argv=None) -> int:
     leader["script"] = leader["script"] * math.ceil(args.minutes * 60.0 / sum(s[2] for s in leader["script"]))
     path.write_text(dumps(raw))
     command = [sys.executable, "-m", "launch.cli", "run", str(path), "--mode", "realtime", "--run-dir", str(run_dir), "--quiet",
-               "--set", f"recording.part_minutes={args.part_minutes}"]
+               "--set", f"recording.part_minutes={args.part_minutes}", *(["--live"] if args.live else [])]
     print(f"soak: {args.robots} robots in real time for {args.minutes:g} min -> {run_dir}", flush=True)
     result = subprocess.run(command)
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -70,6 +72,8 @@ def main(argv=None) -> int:
             thirds = memory["max_by_thirds"]
             if name == "recorder":  # its file's chunk index grows within a part: judged by its trend (module doc)
                 trend, bound = thirds[-1] - thirds[0], peak
+            elif name == "live":  # keeps the whole stream for late viewers, by design (world/recording/live.py): not judged
+                pass
             else:
                 worst = max(worst, peak)
             print(f"{name:>12} {memory['after_warm_up']:>14.1f} {memory['last']:>8.1f} {memory['growth_after_warm_up']:>+9.2f} "
