@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 from pathlib import Path
+from urllib.parse import quote
 
 from world.recording.live import MEMORY, port_of, server_command, viewer_command
 
@@ -57,7 +58,8 @@ def view(run_dir: Path, web_port: int | None) -> int:
         return 1
     command = viewer_command(url, web_port=web_port)
     if web_port is not None:
-        print(f"fleet view: the live view in a browser at http://127.0.0.1:{web_port}/?url={url} (Ctrl-C ends it)", file=sys.stderr)
+        print(f"fleet view: the live view in a browser at http://127.0.0.1:{web_port}/?url={quote(url, safe='')} (Ctrl-C ends it)",
+              file=sys.stderr)
     os.execv(command[0], command)
     return 1  # not reached
 
