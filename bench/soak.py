@@ -72,9 +72,7 @@ def main(argv=None) -> int:
             thirds = memory["max_by_thirds"]
             if name == "recorder":  # its file's chunk index grows within a part: judged by its trend (module doc)
                 trend, bound = thirds[-1] - thirds[0], peak
-            elif name == "live":  # keeps the whole stream for late viewers, by design (world/recording/live.py): not judged
-                pass
-            else:
+            elif name != "live":  # (the live view's server keeps the whole stream for late viewers: not judged)
                 worst = max(worst, peak)
             print(f"{name:>12} {memory['after_warm_up']:>14.1f} {memory['last']:>8.1f} {memory['growth_after_warm_up']:>+9.2f} "
                   f"{peak:>+13.2f} {' / '.join(f'{x:.1f}' for x in thirds):>22}")

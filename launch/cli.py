@@ -245,7 +245,7 @@ def cmd_run(args) -> int:
         return run_fleet(scenario=scenario, scenario_path=str(args.scenario), overrides=args.overrides, mode=args.mode,
                          rtf=args.rtf, run_dir=args.run_dir, record=args.record, summary_path=args.summary, quiet=args.quiet,
                          secure=not args.insecure, tls=args.tls, listen=args.listen, key_dir=args.keys, ros2_sim=args.ros2_sim,
-                         live=args.live or args.view, view=args.view)
+                         live=args.live, view=args.view)
     except HostKeyError as error:
         return _usage(f"fleet run: {error}")
 

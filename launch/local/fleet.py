@@ -33,8 +33,7 @@ from protocol.bus import client_session
 from protocol.keys import HostKeys, Keys
 from protocol.lifecycle import Stop, install_stop_handlers, instance_id, process_logger, settle_memory
 from protocol.scenario import Scenario
-from world.recording.live import port_of
-from world.recording.live import url as live_url
+from world.recording import live as live_view
 
 
 @dataclasses.dataclass
@@ -105,7 +104,7 @@ def run_fleet(*, scenario: Scenario, scenario_path: str, overrides: list[str], m
                       summary_path=summary_path, secure=secure, tls=tls, listen=listen, key_dir=key_dir,
                       placement=placement, host_keys=host_keys)
     launch.ros2_sim = ros2_sim
-    launch.live, launch.view = (live_url(free_port()) if live or view else None), view
+    launch.live, launch.view = (live_view.url(free_port()) if live or view else None), view
     supervisor = Supervisor(launch.run_dir)
     print(f"run {launch.run_id}: {len(scenario.robots)} robots, {mode}, router {launch.endpoint}{' and ' + listen if listen else ''}, "
           f"run directory {launch.run_dir}", file=sys.stderr)
@@ -164,8 +163,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
     if not wait_for_port(launch.port, 20.0):
         raise RuntimeError(f"the router did not open {launch.endpoint} (see {router.log_path})")
     if launch.live:
-        server = supervisor.start("live", ["live-server", "--port", str(port_of(launch.live))])
-        if not wait_for_port(port_of(launch.live), 20.0):
+        server = supervisor.start("live", ["live-server", "--port", str(live_view.port_of(launch.live))])
+        if not wait_for_port(live_view.port_of(launch.live), 20.0):
             raise RuntimeError(f"the live view's server did not open {launch.live} (see {server.log_path})")
     _write_run_info(launch)
     supervisor.start_spawner(launch.scenario_path, launch.overrides)  # it imports and builds while the recorder starts

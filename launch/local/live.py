@@ -29,14 +29,6 @@ def serve(port: int, memory: str | None) -> int:
     return 1  # not reached
 
 
-def live_url(run_dir: Path) -> str | None:
-    """The live view of the run in run_dir (run.json), or None if it is not served live."""
-    try:
-        return json.loads((run_dir / "run.json").read_text()).get("live")
-    except (OSError, ValueError):
-        return None
-
-
 def serving(url: str) -> bool:
     with socket.socket() as probe:
         probe.settimeout(0.5)
@@ -45,10 +37,11 @@ def serving(url: str) -> bool:
 
 def view(run_dir: Path, web_port: int | None) -> int:
     """fleet view RUN_DIR [--web PORT]: 2 if the run was not served live, 1 if its view is gone."""
-    if not (run_dir / "run.json").exists():
-        print(f"fleet view: {run_dir} is not a run directory (no run.json)", file=sys.stderr)
+    try:
+        url = json.loads((run_dir / "run.json").read_text()).get("live")
+    except (OSError, ValueError):
+        print(f"fleet view: {run_dir} is not a run directory (no readable run.json)", file=sys.stderr)
         return 2
-    url = live_url(run_dir)
     if url is None:
         print(f"fleet view: the run in {run_dir} is not served live (start it with `fleet run ... --live` or --view)", file=sys.stderr)
         return 2

@@ -45,13 +45,12 @@ def server_command(port: int, memory: str = MEMORY) -> list[str]:
     return [rerun_binary(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port), "--server-memory-limit", memory]
 
 
-def viewer_command(live_url: str, *, web_port: int | None = None, grpc_port: int | None = None) -> list[str]:
+def viewer_command(live_url: str, *, web_port: int | None = None) -> list[str]:
     """A viewer of the run: the native one, or (web_port) the web viewer served on loopback at
-    that port, for a browser (its own gRPC port: grpc_port). Either binds loopback only."""
+    that port, for a browser. Either binds loopback only."""
     if web_port is None:
         return [rerun_binary(), "--connect", live_url, "--bind", "127.0.0.1", "--port", "auto"]
-    return [rerun_binary(), live_url, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
-            *(["--port", str(grpc_port)] if grpc_port else [])]
+    return [rerun_binary(), live_url, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port)]
 
 
 def save_command(live_url: str, path: Path, port: int) -> list[str]:
