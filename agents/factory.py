@@ -24,15 +24,16 @@ def terminal_law(robot: RobotConfig, dt: float):
     return None
 
 
-def build_controller(scenario: Scenario, robot_id: str):
-    """A controller with `step(Observation) -> Decision` for robot_id."""
+def build_controller(scenario: Scenario, robot_id: str, pose=None):
+    """A controller with `step(Observation) -> Decision` for robot_id; pose: where the robot is
+    when the controller takes over (a waypoint route starts there; default its start pose)."""
     robot = scenario.robot(robot_id)
     dt = scenario.dt
     if robot.controller == "script":
-        return ScriptController(robot.script, dt=dt, horizon=scenario.plan_length(robot_id))
+        return ScriptController(robot.script, dt=dt, horizon=scenario.plan_length(robot_id), start=robot.start_step)
     avoidance = {"radius": robot.safety_radius, "obstacles": scenario.obstacles}
     if robot.controller == "waypoints":
-        return WaypointController(robot.route, start=robot.pose, dt=dt, params=robot.mpc, **avoidance)
+        return WaypointController(robot.route, start=robot.pose if pose is None else pose, dt=dt, params=robot.mpc, **avoidance)
     if robot.controller in ("mpc", "dual-mode"):
         return MPCController(dt=dt, setpoint=robot.setpoint, params=robot.mpc, terminal_law=terminal_law(robot, dt), **avoidance)
     return FeedbackController(terminal_law(robot, dt), bounds=robot.limits, dt=dt, horizon=scenario.plan_length(robot_id),

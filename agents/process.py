@@ -40,6 +40,14 @@ others stand where they are measured, exactly as the in-process runner (launch/a
 hands them to the controller. The lead is what lets a subscription declared
 when a robot comes into reach be in place before that robot's plan is needed.
 
+Changes (protocol/scenario/changes.py): every Pose carries the run's list of changes. A change
+is learned from the first pose that has it: the robot subscribes at once to a new leader's
+decisions (the change takes effect LEAD_STEPS or more steps later, so the leader's plan of the
+step before is in), and a worker thread applies it to the scenario and builds the new
+controller, which can take seconds where the new set point's problem is not compiled yet. At
+the change's step, before deciding, the robot switches to the changed scenario, its new leader
+and, if the change restarts it, the new controller (a waypoint route from its pose then).
+
 The world's liveliness token is watched: when it vanishes (world killed, router gone, or the
 network cut between this host and the world's) the robot stops commanding (no poses come)
 and waits: in real time for `supervision.rejoin_within` seconds, for the world to come back
@@ -50,6 +58,7 @@ wait is over, it exits with an error.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -64,7 +73,8 @@ from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejec
 from protocol.keys import WORLD, Keys
 from protocol.lifecycle import instance_id, settle_memory
 from protocol.messages import Decision, MessageError, Pose, decode, encode, now_ns
-from protocol.scenario import Scenario
+from protocol.scenario import Scenario, ScenarioError
+from protocol.scenario.changes import Change, apply, restarted
 
 
 class AgentAbort(RuntimeError):
@@ -92,6 +102,7 @@ class Agent:
         self.max_age_ns = int(self.STALE_STEPS * period * 1e9)
         self.world_grace = max(self.WORLD_GRACE, scenario.supervision.rejoin_within if mode == "realtime" else 0.0)
         self.world_losses = 0
+        self.scenario_at_start = scenario
         self.robot = scenario.robot(robot_id)
         self.leader = self.robot.leader
         self.controller = build_controller(scenario, robot_id)
@@ -118,6 +129,12 @@ class Agent:
         self.stalls = {s.step: s.seconds for s in scenario.faults.stalls if s.robot == robot_id}
         self._pose_seen_at: float | None = None
         self._links: dict[str, FaultyLink] = {}
+        self.initial_leader = self.leader
+        self.known: list[Change] = []  # the run's changes, as the poses carry them
+        self._built: list[tuple[Scenario, object] | None] = []  # per known change: the scenario after it, a prebuilt controller
+        self._built_ready = threading.Condition()
+        self._builder: threading.Thread | None = None
+        self.applied = 0  # changes in effect
 
     # ------------------------------------------------------------ bus
     def _declare(self):
@@ -142,16 +159,18 @@ class Agent:
 
     def _watch(self, other: str, k: int) -> None:
         if other != self.leader:
-            if other not in self.watched:
+            if other not in self.plans:  # (a leader to come has its plans collected here already)
                 self.tap.subscribe(self.session, self.keys.decision(other))
                 self.plans[other] = {}
-                self.ever_watched.add(other)
+            self.ever_watched.add(other)
             self.watched[other] = k
 
     def _unwatch_stale(self, k: int) -> None:
         for other in [o for o, seen in self.watched.items() if k - seen > self.FORGET_STEPS]:
-            self.tap.unsubscribe(self.keys.decision(other))
-            del self.watched[other], self.plans[other]
+            del self.watched[other]
+            if other not in self._leaders_to_come():
+                self.tap.unsubscribe(self.keys.decision(other))
+                del self.plans[other]
 
     def _handle(self, item) -> None:
         key, payload, received_ns = item
@@ -173,7 +192,9 @@ class Agent:
                     return
                 pose = decode(payload, expect="pose", subject=subject)
                 self._fresh_pose(pose, received_ns)
-                if self.leader and self.leader not in pose.measured:
+                self._learn(pose.changes)
+                leader = self._leader_at(pose.k)
+                if leader and leader not in pose.measured:
                     raise MessageError("value", f"a pose of step {pose.k} without the leader's measured pose")
                 self._check_pose_step(pose)
                 self.poses[pose.k] = pose
@@ -185,7 +206,7 @@ class Agent:
                 k = decision.k + 1  # the plan's first step
                 self._check_step(k, k >= self.k and k not in self.leader_plans)
                 self.leader_plans[k] = decision.plan
-            elif family == "decision" and subject in self.watched:
+            elif family == "decision" and subject in self.plans:
                 decision = decode(payload, expect="decision", subject=subject, rows=self.plan_lengths[subject])
                 self._fresh_plan(decision)
                 k = decision.k + 1
@@ -193,6 +214,90 @@ class Agent:
                 self.plans[subject][k] = decision.plan
         except MessageError as error:
             self.rejections.add(error, key)
+
+    # ------------------------------------------------------------ changes
+    def _learn(self, changes: tuple[Change, ...]) -> None:
+        """Take the changes not known yet: subscribe to new leaders now, build in the background."""
+        if len(changes) <= len(self.known):
+            return
+        for change in changes[len(self.known):]:
+            self.known.append(change)
+            self._built.append(None)
+            leader = change.robots.get(self.robot_id, {}).get("leader")
+            if leader and leader != self.leader and leader not in self.plans:
+                self.tap.subscribe(self.session, self.keys.decision(leader))
+                self.plans[leader] = {}
+        if self._builder is None or not self._builder.is_alive():
+            self._builder = threading.Thread(target=self._build, name="changes", daemon=True)
+            self._builder.start()
+
+    def _build(self) -> None:
+        """Worker: apply the known changes in order; prebuild this robot's controller where a
+        change restarts it (not a waypoint route: that starts from the pose at the change)."""
+        while True:
+            with self._built_ready:
+                todo = next((n for n, b in enumerate(self._built) if b is None), None)
+                if todo is None:
+                    return
+                before = self._built[todo - 1][0] if todo else self.scenario_at_start
+                change = self.known[todo]
+            try:
+                after = apply(before, change)
+                robot = after.robot(self.robot_id)
+                controller = (build_controller(after, self.robot_id)
+                              if self.robot_id in restarted(before, after, change) and robot.controller != "waypoints" else None)
+                built = (after, controller)
+            except ScenarioError as error:  # the world checked it: this robot cannot make it (a different scenario file?)
+                self.log.error("change %d cannot be made here: %s", todo + 1, error)
+                built = (before, None)
+            with self._built_ready:
+                self._built[todo] = built
+                self._built_ready.notify_all()
+
+    def _leader_at(self, k: int) -> str | None:
+        leader = self.initial_leader
+        for change in self.known:
+            if change.at <= k and "leader" in change.robots.get(self.robot_id, {}):
+                leader = change.robots[self.robot_id]["leader"]
+        return leader
+
+    def _leaders_to_come(self) -> set[str]:
+        return {c.robots[self.robot_id]["leader"] for c in self.known[self.applied:] if "leader" in c.robots.get(self.robot_id, {})}
+
+    def _take_effect(self, k: int, pose) -> None:
+        """Before deciding step k: switch to every known change whose step has come."""
+        while self.applied < len(self.known) and self.known[self.applied].at <= k:
+            n = self.applied
+            waited = time.monotonic()
+            with self._built_ready:
+                while self._built[n] is None:
+                    self._built_ready.wait(0.5)
+            if (waited := time.monotonic() - waited) > 0.05:
+                self.log.warning("change %d: waited %.2f s for its controller to be built", n + 1, waited)
+            before = self.scenario
+            after, controller = self._built[n]
+            self.applied += 1
+            if after is before:
+                continue
+            change = self.known[n]
+            self.scenario, self.robot = after, after.robot(self.robot_id)
+            if self.robot_id in restarted(before, after, change):
+                self.controller = controller if controller is not None else build_controller(after, self.robot_id, pose=np.array(pose.pose))
+            old, self.leader = self.leader, self.robot.leader
+            if self.leader != old:
+                if old is not None:
+                    if old in self.watched:
+                        self.plans[old] = self.leader_plans
+                    else:
+                        self.tap.unsubscribe(self.keys.decision(old))
+                self.leader_plans = self.plans.pop(self.leader, {})  # collected since the change was learned
+                self.watched.pop(self.leader, None)
+                self.leader_plan_length = after.plan_length(self.leader) if self.leader else None
+                self.shifted_in_a_row = 0
+            if self.avoid:
+                self.gives_way = frozenset(after.gives_way_to(self.robot_id))
+                self.ignored = after.ignored_by(self.robot_id)
+            self.log.info("step %d: change %d in effect (%s)", k, n + 1, change.kind)
 
     def _fresh_pose(self, pose, received_ns: int) -> None:
         """Real time: reject a pose that came in more than max_age ago (this host's clock, at
@@ -326,6 +431,7 @@ class Agent:
         if self.k >= self.scenario.steps:
             return False  # the world's final pose: nothing to decide
         k, pose = self.k, self.poses[self.k]
+        self._take_effect(k, pose)
         if self._pose_seen_at is None:
             self._pose_seen_at = time.monotonic()
         leader_pose = np.array(pose.measured[self.leader]) if self.leader else None

@@ -2,7 +2,8 @@
 
 It is the "operator specified motion" of Section III. Time is counted in steps: a segment
 of duration T starting at t covers steps round(t/dt) .. round((t+T)/dt) - 1, and after the
-last segment the robot stands still. Its plan u_hat(.; k+1) is the script's next H inputs,
+last segment the robot stands still. A script given mid-run (a route change) counts from the
+step it starts at, `start`. Its plan u_hat(.; k+1) is the script's next H inputs,
 exact by construction.
 """
 
@@ -23,13 +24,14 @@ class Segment:
 
 
 class ScriptController:
-    def __init__(self, segments: tuple[Segment, ...], *, dt: float, horizon: int):
-        self.horizon = horizon
+    def __init__(self, segments: tuple[Segment, ...], *, dt: float, horizon: int, start: int = 0):
+        self.horizon, self.start = horizon, start
         self._inputs = np.array([[s.v, s.w] for s in segments], dtype=np.float64).reshape(-1, 2)
         ends = np.cumsum([s.duration for s in segments]) if segments else np.zeros(0)
         self.segment_end_steps = tuple(int(round(t / dt)) for t in ends)
 
     def input_at(self, k: int) -> np.ndarray:
+        k -= self.start
         for index, end in enumerate(self.segment_end_steps):
             if k < end:
                 return self._inputs[index].copy()

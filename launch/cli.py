@@ -15,6 +15,7 @@
     fleet run SCENARIO ... --live | --view        also serve its recording live (--view: and open a viewer on it)
     fleet view RUN_DIR [--web PORT]              a viewer on a run served live
     fleet ctl RUN_DIR status                     a running fleet: each robot's mode, errors, leader, liveness
+    fleet ctl RUN_DIR reshape|route FILE [--at STEP]   change it: new leaders and set points, or a root's route
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
     fleet montecarlo SCENARIO [--trials M] [--seed S] [--offset R] [--heading A] [--workers W] [--out DIR]
     fleet encounters SCENARIO [--trials M] [--seed S] [--angles A B] [--offset D] [--workers W] [--out DIR]
@@ -159,9 +160,12 @@ def _analysis_parsers(sub) -> None:
     enc.add_argument("--speeds", type=float, nargs=2, metavar=("LO", "HI"), help="its root's speed (default: its own +-10%%)")
     enc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     enc.add_argument("--out", type=Path, help="output directory (default runs/encounters-<scenario>-seed<S>/)")
-    ctl = sub.add_parser("ctl", help="a running fleet: status (each robot's mode, errors, leader, liveness)")
+    ctl = sub.add_parser("ctl", help="a running fleet: status (each robot's mode, errors, leader, liveness); "
+                                     "reshape FILE (new leaders and set points), route FILE (a root's script or waypoints)")
     ctl.add_argument("run_dir", type=Path)
-    ctl.add_argument("action", choices=["status"])
+    ctl.add_argument("action", choices=["status", "reshape", "route"])
+    ctl.add_argument("file", type=Path, nargs="?", help="reshape, route: [robots.<id>] tables with the fields that change")
+    ctl.add_argument("--at", type=int, metavar="STEP", help="the step it takes effect at (default: as soon as it can be announced)")
     view = sub.add_parser("view", help="a viewer on a run served live (fleet run --live)")
     view.add_argument("run_dir", type=Path)
     view.add_argument("--web", type=int, metavar="PORT", help="serve the web viewer on this loopback port instead, for a browser")
@@ -327,9 +331,17 @@ def cmd_piece(args) -> int:
 
 
 def cmd_ctl(args) -> int:
-    from launch.local.status import status
+    if args.action == "status":
+        if args.file is not None or args.at is not None:
+            return _usage("fleet ctl: status takes no FILE and no --at")
+        from launch.local.status import status
 
-    return status(args.run_dir)
+        return status(args.run_dir)
+    if args.file is None:
+        return _usage(f"fleet ctl: {args.action} needs a FILE of [robots.<id>] tables")
+    from launch.local.operate import operate
+
+    return operate(args.run_dir, args.action, args.file, args.at)
 
 
 def cmd_view(args) -> int:

@@ -6,6 +6,8 @@
     fleet/<run>/robot/<robot>/decision    robot -> world, its followers, observers
                                                                    Decision: u(k), plan u_hat(.; k+1) (step 2d), telemetry
     fleet/<run>/recorder/report           recorder -> launcher     RecordReport: what the recording holds and misses, at its close
+    fleet/<run>/operator/change           operator -> world        a query: a change to make (protocol/scenario/changes.py); the
+                                                                   world's reply says at which step, or why not
     fleet/<run>/alive/<role>/<id>/<instance>   liveliness tokens (role: world, robot, recorder)
 
     fleet/_hosts/<host>/request           launcher -> host daemon    sealed requests (launch/hosts/keys.py)
@@ -69,6 +71,10 @@ class Keys:
     @property
     def poses(self) -> str:
         return f"{self.prefix}/world/poses"
+
+    @property
+    def operator_change(self) -> str:
+        return f"{self.prefix}/operator/change"
 
     @property
     def record_report(self) -> str:

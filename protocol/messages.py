@@ -36,7 +36,7 @@ from typing import ClassVar
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 MAX_PAYLOAD = 64 * 1024  # bytes; the largest real message (the poses of 64 robots) is under 2 KiB
 MAX_STEP = 10**9
 MAX_ENTRIES = 4096  # entries of a map (robots of a run); the payload limit bounds it too
@@ -79,6 +79,7 @@ class Pose(Message):
     pose: tuple[float, float, float]
     u_applied: tuple[float, float] | None
     measured: dict[str, tuple[float, float, float]]
+    changes: tuple = ()  # every change of the run the world has accepted (protocol/scenario/changes.py: Change), in order
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +93,7 @@ class Poses(Message):
     poses: np.ndarray
     applied: np.ndarray | None
     cmd_latency_ms: dict[str, float]
+    changes: tuple = ()  # as Pose.changes
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,10 +194,11 @@ def encode(message: Message) -> bytes:
     if isinstance(message, Pose):
         body.update(robot=message.robot, pose=_floats(message.pose),
                     u_applied=None if message.u_applied is None else _floats(message.u_applied),
-                    measured={rid: _floats(q) for rid, q in message.measured.items()})
+                    measured={rid: _floats(q) for rid, q in message.measured.items()}, changes=[c.wire() for c in message.changes])
     elif isinstance(message, Poses):
         body.update(poses=_bin(message.poses), applied=None if message.applied is None else _bin(message.applied),
-                    cmd_latency_ms={rid: float(ms) for rid, ms in message.cmd_latency_ms.items()})
+                    cmd_latency_ms={rid: float(ms) for rid, ms in message.cmd_latency_ms.items()},
+                    changes=[c.wire() for c in message.changes])
     elif isinstance(message, Decision):
         body.update(u=_floats(message.u), plan=_bin(message.plan), mode=message.mode,
                     cost=None if message.cost is None else float(message.cost),
@@ -302,11 +305,35 @@ def _measured(value, name: str) -> dict[str, tuple[float, float, float]]:
     return {_str(rid, f"{name} key", limit=64): _vector(q, f"{name}[{rid}]", 3) for rid, q in value.items()}
 
 
+_CHANGES: dict[bytes, object] = {}  # a run has a few changes, and every pose repeats them: decoded once
+
+
+def _changes(value, name: str) -> tuple:
+    from protocol.scenario.changes import MAX_CHANGES, Change
+    from protocol.scenario.fields import ScenarioError
+
+    if type(value) is not list or len(value) > MAX_CHANGES:
+        raise MessageError("value", f"{name} must be a list of at most {MAX_CHANGES} changes")
+    out = []
+    for n, item in enumerate(value):
+        packed = msgpack.packb(item, use_bin_type=True)
+        change = _CHANGES.get(packed)
+        if change is None:
+            try:
+                change = Change.from_wire(item, f"{name}[{n}]")
+            except ScenarioError as error:
+                raise MessageError("value", str(error)[:200]) from None
+            if len(_CHANGES) < 4 * MAX_CHANGES:
+                _CHANGES[packed] = change
+        out.append(change)
+    return tuple(out)
+
+
 _ERROR_SET = frozenset(ERROR_KEYS)
 _COMMON = ("v", "type", "k", "t", "sender", "stamp_ns")
 _KEYS = {
-    "pose": frozenset((*_COMMON, "robot", "pose", "u_applied", "measured")),
-    "poses": frozenset((*_COMMON, "poses", "applied", "cmd_latency_ms")),
+    "pose": frozenset((*_COMMON, "robot", "pose", "u_applied", "measured", "changes")),
+    "poses": frozenset((*_COMMON, "poses", "applied", "cmd_latency_ms", "changes")),
     "decision": frozenset((*_COMMON, "u", "plan", "mode", "cost", "solve_ms", "status", "errors", "leader_plan", "step_ms",
                            "cpu_s", "rejected", "avoid", "clearance", "near")),
     "clock": frozenset((*_COMMON, "phase", "steps", "late", "missing", "rejected", "lost", "rejoined", "detail", "plant")),
@@ -328,7 +355,7 @@ def _pose(body: dict, subject: str, rows) -> Pose:
     applied = body["u_applied"]
     return Pose(k=k, t=t, sender=sender, stamp_ns=stamp, robot=robot, pose=_vector(body["pose"], "pose", 3),
                 u_applied=None if applied is None else _vector(applied, "u_applied", 2),
-                measured=_measured(body["measured"], "measured"))
+                measured=_measured(body["measured"], "measured"), changes=_changes(body["changes"], "changes"))
 
 
 def _poses(body: dict, subject: str, rows) -> Poses:
@@ -340,7 +367,7 @@ def _poses(body: dict, subject: str, rows) -> Poses:
     applied = body["applied"]
     return Poses(k=k, t=t, sender=sender, stamp_ns=stamp, poses=_array(body["poses"], "poses", rows, 3),
                  applied=None if applied is None else _array(applied, "applied", rows, 2),
-                 cmd_latency_ms=_latencies(body["cmd_latency_ms"], "cmd_latency_ms"))
+                 cmd_latency_ms=_latencies(body["cmd_latency_ms"], "cmd_latency_ms"), changes=_changes(body["changes"], "changes"))
 
 
 def _decision(body: dict, subject: str, rows) -> Decision:

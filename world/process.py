@@ -27,11 +27,19 @@ its body is held still (v = w = 0) and the run goes on for everyone else; a new 
 (a restart) takes over from the current pose at the next step. In lockstep a lost robot stops
 the run (abort): a restarted robot could not get back the messages of the step it missed, and
 the run could not stay deterministic.
+
+Changes (protocol/scenario/changes.py): the world holds the run's list of changes, the
+scenario's [[change]] and those an operator asks for (a query on operator/change, answered with
+the step it takes effect at or the one-line reason it cannot) and, with [supervision] on_lost =
+"reparent", the repairs it makes itself (world/repair.py). Every Pose and Poses carries the whole
+list, so every robot knows a change before its step and a robot restarted mid-run knows them all;
+from a change's step on, the world measures each robot's leader of the changed scenario.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -41,8 +49,10 @@ from protocol.bus import APPEARED, VANISHED, DelayLine, FaultyLink, Inbox, Rejec
 from protocol.keys import WORLD, Keys
 from protocol.lifecycle import GcWatch, SchedProbe, instance_id, settle_memory
 from protocol.messages import Clock, MessageError, Pose, Poses, decode, encode, now_ns
-from protocol.scenario import Scenario
+from protocol.scenario import Scenario, ScenarioError
+from protocol.scenario.changes import MAX_CHANGES, Change, apply, check_step, lead_steps, read_change
 from world.plant import SimulatedPlant
+from world.repair import rejoin, repair
 
 PHASES = ("measure", "publish", "commands", "apply")  # of a world step, for its CPU per phase (timing.json)
 
@@ -102,6 +112,17 @@ class World:
         self.ready_ns = self.start_ns = 0  # monotonic: every participant up; step 0 published
         self._probe = SchedProbe()
         self._deadline_ns = 0
+        # changes: the run's list, the scenario after each, how many are in effect (guarded: operators' queries come on Zenoh's threads)
+        self.initial = scenario
+        self.lead = lead_steps(scenario, mode, rtf)  # steps between a change's announcement and its step
+        self._changes_lock = threading.Lock()
+        self.changes: list[Change] = []
+        self._after: list[Scenario] = []
+        for change in scenario.changes:
+            self._accept(change)
+        self._effective = self._announced = 0
+        self.repairs: dict[str, int] = {}  # lost robot -> index of the change that repaired round it (-1: none could be)
+        self._gone: dict[str, int] = {}  # robot -> monotonic ns its last token vanished, while it stays gone
 
     # ------------------------------------------------------------ bus
     def _publishers(self):
@@ -146,6 +167,8 @@ class World:
         t = k * self.scenario.dt
         q = {rid: tuple(map(float, poses[n])) for n, rid in enumerate(self.ids)}
         index = self._index
+        with self._changes_lock:
+            changes = tuple(self.changes)
         for n, rid in enumerate(self.ids):
             u = None if applied is None else (float(applied[n, 0]), float(applied[n, 1]))
             leader = self.leaders[rid]
@@ -157,10 +180,11 @@ class World:
                 others = others[fresh[others]]
                 near = others[np.hypot(*(poses[others, :2] - poses[n, :2]).T) <= reach] if len(others) else others
                 measured.update((self.ids[m], q[self.ids[m]]) for m in near)
-            message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=q[rid], u_applied=u, measured=measured)
+            message = Pose(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), robot=rid, pose=q[rid], u_applied=u, measured=measured,
+                           changes=changes)
             self._pose_pub[rid].put(encode(message))
         self._poses_pub.put(encode(Poses(k=k, t=t, sender=WORLD, stamp_ns=now_ns(), poses=poses, applied=applied,
-                                         cmd_latency_ms=self._latency_ms)))
+                                         cmd_latency_ms=self._latency_ms, changes=changes)))
 
     def _drain(self, timeout: float, current: int) -> None:
         """Read the inbox for up to `timeout` seconds (returns after the first item), then the tap."""
@@ -222,10 +246,13 @@ class World:
                 self.duplicates += 1  # it sees the live instance's token and exits 2 before it sends anything
                 self.log.warning("a second instance %s of robot %s while %s is live", instance, ident, ", ".join(sorted(live)))
             live.add(instance)
+            if role == "robot":
+                self._gone.pop(ident, None)
         else:
             live.discard(instance)
             if role == "robot" and not live and ident in self.ids and self.k < self.scenario.steps:
                 self.lost[ident], self.lost_ns[ident] = self.k, received_ns
+                self._gone[ident] = time.monotonic_ns()
                 self.log.error("robot %s lost at step %d: its liveliness token vanished", ident, self.k)
 
     def alive(self, rid: str) -> bool:
@@ -242,6 +269,7 @@ class World:
             self._drain(0.1, 0)
         self.lost.clear()
         self.rejoined.clear()
+        self._gone.clear()
         try:
             self.plant.wait_ready(self.timeout)  # a ROS 2 plant: every robot's odometry is in
         except TimeoutError as error:
@@ -256,6 +284,7 @@ class World:
         else:
             self.inbox.subscribe(self.session, self.keys.all_decisions)
         self._publishers()
+        self._queryable = self.session.declare_queryable(self.keys.operator_change, self._on_change)
         token = self.session.liveliness().declare_token(self.keys.alive("world", WORLD, instance_id()))
         try:
             self.wait_for_participants()
@@ -274,6 +303,8 @@ class World:
         self.start_ns = time.monotonic_ns()
         for k in range(K):
             self.k = k
+            self._supervise(k)
+            self._take_effect(k)
             c0 = time.thread_time_ns()
             poses, fresh = self.plant.measure(k)
             for detail in self.plant.drain_events():
@@ -313,6 +344,108 @@ class World:
         self.loop_s = time.monotonic() - start
         self._clock(K, "done")
         return poses
+
+    # ------------------------------------------------------------ changes
+    def _accept(self, change: Change) -> Scenario:
+        """Add a change to the run's list (the caller holds the lock or is the only thread);
+        raises ScenarioError if it cannot be made on the scenario the changes before it leave."""
+        if len(self.changes) >= MAX_CHANGES:
+            raise ScenarioError("change", f"the run has had {MAX_CHANGES} changes, the most it can")
+        if self.changes and change.at < self.changes[-1].at:
+            raise ScenarioError("at", f"step {change.at} is before change {len(self.changes)}'s step {self.changes[-1].at}")
+        after = apply(self._after[-1] if self._after else self.initial, change)
+        self.changes.append(change)
+        self._after.append(after)
+        return after
+
+    def _take_effect(self, k: int) -> None:
+        """Announce the changes accepted since the last step, and switch to those whose step is k
+        (before the poses of step k go out)."""
+        with self._changes_lock:
+            new = list(enumerate(self.changes))[self._announced:]
+        for n, change in new:
+            self.event(k, f"change {n + 1} announced: {change.describe()}")
+        self._announced += len(new)
+        while self._effective < len(self.changes) and self.changes[self._effective].at <= k:
+            with self._changes_lock:
+                change, self.scenario = self.changes[self._effective], self._after[self._effective]
+            self._effective += 1
+            self.leaders = {r.id: r.leader for r in self.scenario.robots}
+            self.event(k, f"change {self._effective} in effect: {change.describe()}")
+
+    def _on_change(self, query) -> None:
+        """An operator's change (on Zenoh's thread): accepted for a step still ahead, or refused
+        with one line; nothing else happens to the run either way."""
+        import msgpack
+
+        try:
+            try:
+                request = msgpack.unpackb(query.payload.to_bytes(), raw=False) if query.payload is not None else None
+            except Exception:  # msgpack raises several unrelated types for malformed input
+                raise ScenarioError("change", "not a msgpack map") from None
+            if not isinstance(request, dict) or set(request) - {"at", "kind", "robots"}:
+                raise ScenarioError("change", "must be a map of at, kind, robots")
+            kind = request.get("kind")
+            if kind not in (None, "reshape", "route"):
+                raise ScenarioError("kind", f"must be \"reshape\" or \"route\", got {kind!r}")
+            with self._changes_lock:
+                now = self.k
+                at = request.get("at")
+                if at is None:
+                    at = max(now + self.lead, self.changes[-1].at if self.changes else 0)
+                if type(at) is not int:
+                    raise ScenarioError("at", f"must be a step (an integer), got {at!r}")
+                change = read_change({"robots": request.get("robots")}, at=at, kind=kind, origin="operator")
+                check_step(change, self.scenario, now, self.lead)
+                self._accept(change)
+                number = len(self.changes)
+        except ScenarioError as error:
+            self.log.warning("operator change refused: %s", error)
+            query.reply_err(msgpack.packb({"refused": str(error)}))
+            return
+        self.log.warning("operator change %d accepted: %s", number, change.describe())
+        query.reply(query.key_expr, msgpack.packb({"change": number, "at": change.at, "t": change.at * self.scenario.dt}))
+
+    def _supervise(self, k: int) -> None:
+        """on_lost = "reparent" (real time): repair round a robot gone for rejoin_within, and let
+        it back into its slot when it returns."""
+        if self.scenario.supervision.on_lost != "reparent" or self.mode != "realtime":
+            return
+        now, within = time.monotonic_ns(), self.scenario.supervision.rejoin_within
+        for rid, gone_ns in list(self._gone.items()):
+            if rid in self.repairs or now - gone_ns < within * 1e9:
+                continue
+            change = repair(self._after[-1] if self._after else self.initial, rid, k + self.lead)
+            if change is None:
+                self.repairs[rid] = -1
+                self.event(k, f"robot {rid} lost for {within:g} s: nothing to repair "
+                              f"({'a root: its followers hold its last plans' if self.leaders[rid] is None else 'it leads no robot'})")
+                continue
+            self._try_accept(k, change, rid)
+        for rid, index in list(self.repairs.items()):
+            if index >= 0 and self.alive(rid):
+                del self.repairs[rid]
+                repaired = self.changes[index]
+                back = rejoin(self._after[index - 1] if index else self.initial, self._after[-1], repaired, k + self.lead, rid)
+                if back is not None:
+                    self._try_accept(k, back, None)
+            elif index < 0 and self.alive(rid):
+                del self.repairs[rid]
+
+    def _try_accept(self, k: int, change: Change, lost: str | None) -> None:
+        try:
+            with self._changes_lock:
+                change = Change(at=max(change.at, self.changes[-1].at if self.changes else 0), robots=change.robots,
+                                kind=change.kind, origin=change.origin, note=change.note)
+                self._accept(change)
+                number = len(self.changes)
+        except ScenarioError as error:
+            self.event(k, f"{change.note}: the repair cannot be made ({error})")
+            if lost is not None:
+                self.repairs[lost] = -1
+            return
+        if lost is not None:
+            self.repairs[lost] = number - 1
 
     def timing(self) -> dict:
         """Per-run timing (timing.json), one entry per step k = 0 .. steps-1:

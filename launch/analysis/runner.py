@@ -6,6 +6,9 @@ At every step k, in this order, exactly as the distributed agents do it:
 2. every controller decides u_j(k) and u_hat_j(.; k+1) from that observation alone (so the
    order among robots does not matter: nobody sees a neighbour's step-k decision);
 3. the plant integrates all robots one step with world.model.step_poses.
+Timed changes (protocol/scenario/changes.py) take effect before step 1 of the step they name:
+the scenario in effect is the changed one, and the robots the change restarts get new
+controllers built at their pose of that step.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from agents.factory import build_controller
 from agents.plans import initial_plan
 from agents.types import Decision, Observation
 from protocol.scenario import Scenario
+from protocol.scenario.changes import Change, apply, restarted
 from world.model import step_poses
 
 
@@ -37,6 +41,14 @@ class RunRecord:
     avoid: list[list[str]] = field(default_factory=list)  # [k][n]: Decision.avoid
     clearance: list[list[float | None]] = field(default_factory=list)  # [k][n]: Decision.clearance
     wall_time: float = 0.0
+    changes: list[Change] = field(default_factory=list)  # the changes that took effect, in order
+
+    def scenarios(self, initial: Scenario) -> list[tuple[int, Scenario]]:
+        """(first step, scenario in effect) for the run's start and after each change."""
+        out = [(0, initial)]
+        for change in self.changes:
+            out.append((change.at, apply(out[-1][1], change)))
+        return out
 
     @property
     def steps(self) -> int:
@@ -84,9 +96,11 @@ def standing(scenario: Scenario, robot_id: str):
     return initial_plan(scenario.plan_length(robot_id))
 
 
-def run_in_process(scenario: Scenario, *, progress=None, inspect=None, started=None) -> RunRecord:
+def run_in_process(scenario: Scenario, *, progress=None, inspect=None, started=None, changes: tuple[Change, ...] | None = None) -> RunRecord:
     """progress(k + 1, K) after each step; inspect(k, controllers, decisions) after the decisions of
-    step k; started(record) once, before step 0, with the record being filled."""
+    step k; started(record) once, before step 0, with the record being filled; changes: timed
+    changes, each at its step (default the scenario's [[change]])."""
+    pending = sorted(scenario.changes if changes is None else changes, key=lambda c: c.at)
     ids = tuple(r.id for r in scenario.robots)
     controllers = {rid: build_controller(scenario, rid) for rid in ids}
     K, N = scenario.steps, len(ids)
@@ -98,6 +112,13 @@ def run_in_process(scenario: Scenario, *, progress=None, inspect=None, started=N
     start = time.perf_counter()
     for k in range(K):
         poses = dict(zip(ids, record.poses[k]))
+        while pending and pending[0].at == k:
+            change = pending.pop(0)
+            changed = apply(scenario, change)
+            for rid in restarted(scenario, changed, change):
+                controllers[rid] = build_controller(changed, rid, pose=poses[rid])
+            scenario = changed
+            record.changes.append(change)
         decisions = [controllers[rid].step(observe(scenario, rid, k, poses, plans)) for rid in ids]
         plans = {rid: d.plan for rid, d in zip(ids, decisions)}
         record.append(k, decisions)

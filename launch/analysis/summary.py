@@ -27,6 +27,7 @@ from agents.mpc import stage_cost
 from launch.analysis.runner import RunRecord
 from launch.analysis.smoothness import formation_string_gain, input_measures, string_gains
 from protocol.scenario import Scenario
+from protocol.scenario.changes import restarted
 
 LYAPUNOV_RTOL = 1e-9
 PLAN_TOL = 1e-9  # a leader's input or plan entry this close to the predicted one counts as kept
@@ -76,17 +77,28 @@ class LemmaStep:
         return LYAPUNOV_RTOL * (1.0 + abs(self.j_k))
 
 
-def lemma_steps(scenario: Scenario, record: RunRecord, robot_id: str) -> list[LemmaStep] | None:
-    """Every step where Lemma 4.3 is checked for a dual-mode follower (None for other robots)."""
+def in_effect(epochs: list[tuple[int, Scenario]], k: int) -> Scenario:
+    """The scenario in effect at step k, of RunRecord.scenarios' list."""
+    return next(s for start, s in reversed(epochs) if start <= k)
+
+
+def lemma_steps(scenario: Scenario, record: RunRecord, robot_id: str, epochs=None) -> list[LemmaStep] | None:
+    """Every step where Lemma 4.3 is checked for a dual-mode follower (None for other robots):
+    with changes, of the scenario in effect at k, and not across a change of this robot's leader
+    or set point (its problem changes there: no decrease is claimed)."""
+    epochs = epochs or [(0, scenario)]
     robot = scenario.robot(robot_id)
     if robot.controller != "dual-mode" or not record.plans:
         return None
     j = record.robot_ids.index(robot_id)
-    i = record.robot_ids.index(robot.leader)
     steps = []
     for k in range(record.steps - 1):
         if record.modes[k][j] != "mpc" or record.modes[k + 1][j] != "mpc":
             continue
+        robot, after = in_effect(epochs, k).robot(robot_id), in_effect(epochs, k + 1).robot(robot_id)
+        if (after.leader, after.setpoint) != (robot.leader, robot.setpoint) or robot.leader is None:
+            continue
+        i = record.robot_ids.index(robot.leader)
         x_next = cartesian_error(record.poses[k + 1, i], record.poses[k + 1, j], robot.setpoint.cartesian)
         avoiding = bool(record.avoid) and any(record.avoid[s][j] in ("active", "relaxed") for s in (k, k + 1))
         steps.append(LemmaStep(k, record.costs[k][j], record.costs[k + 1][j],
@@ -94,7 +106,7 @@ def lemma_steps(scenario: Scenario, record: RunRecord, robot_id: str) -> list[Le
     return steps
 
 
-def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> dict | None:
+def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str, epochs=None) -> dict | None:
     """Lemma 4.3 for one dual-mode follower, or None if it does not apply, split by the Lemma's
     assumption that the model is perfect, which for the leader's part means that it kept the
     plan the follower predicted with from k to k+1 (`leader_kept_plan`; a scripted leader keeps
@@ -102,7 +114,7 @@ def lyapunov_check(scenario: Scenario, record: RunRecord, robot_id: str) -> dict
     "worst_excess"} where it held, and the same under "leader_changed_plan" where it did not
     (reported, not a failure of the method), and under "avoiding" the steps where a distance
     constraint bound at k or k+1 (the problem is then not the paper's: no decrease is claimed)."""
-    steps = lemma_steps(scenario, record, robot_id)
+    steps = lemma_steps(scenario, record, robot_id, epochs)
     if steps is None:
         return None
 
@@ -124,8 +136,8 @@ def avoidance_summary(record: RunRecord, j: int) -> dict:
     return {"steps": steps, "min_clearance": min(clear, default=None)}
 
 
-def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int) -> dict:
-    robot = scenario.robot(robot_id)
+def _errors_at(scenario: Scenario, record: RunRecord, robot_id: str, k: int, epochs=None) -> dict:
+    robot = (in_effect(epochs, k) if epochs else scenario).robot(robot_id)
     i, j = record.robot_ids.index(robot.leader), record.robot_ids.index(robot_id)
     return formation_errors(record.poses[k, i], record.poses[k, j], robot.setpoint.cartesian, robot.setpoint.polar)
 
@@ -141,14 +153,15 @@ def segment_end_steps(scenario: Scenario, steps: int | None = None) -> list[int]
     return [k for k in script.segment_end_steps if k <= last]
 
 
-def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
-    robot = scenario.robot(robot_id)
+def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str, epochs=None) -> dict:
+    epochs = epochs or [(0, scenario)]
+    robot = epochs[-1][1].robot(robot_id)  # as at the end
     j = record.robot_ids.index(robot_id)
     modes = [step[j] for step in record.modes]
     solve = [step[j] for step in record.solve_ms if step[j] is not None]
     inputs = record.inputs[:, j]
     follower = robot.leader is not None
-    lyap = lyapunov_check(scenario, record, robot_id)
+    lyap = lyapunov_check(scenario, record, robot_id, epochs)
     mode_steps: dict[str, int] = {}
     for mode in modes:
         mode_steps[mode] = mode_steps.get(mode, 0) + 1
@@ -156,9 +169,10 @@ def robot_summary(scenario: Scenario, record: RunRecord, robot_id: str) -> dict:
         "leader": robot.leader,
         "controller": robot.controller if robot.controller != "dual-mode" else f"dual-mode/{robot.terminal}",
         "final_pose": [float(x) for x in record.poses[-1, j]],
-        "final_error": _errors_at(scenario, record, robot_id, record.steps) if follower else None,
+        "final_error": _errors_at(scenario, record, robot_id, record.steps, epochs) if follower else None,
         "segment_end_errors": (
-            [{"step": k, "t": k * scenario.dt, **_errors_at(scenario, record, robot_id, k)} for k in segment_end_steps(scenario, record.steps)]
+            [{"step": k, "t": k * scenario.dt, **_errors_at(scenario, record, robot_id, k, epochs)}
+             for k in segment_end_steps(scenario, record.steps) if in_effect(epochs, k).robot(robot_id).leader]
             if follower else None
         ),
         "first_terminal_step": next((k for k, m in enumerate(modes) if m == "terminal"), None),
@@ -206,12 +220,30 @@ def separation(scenario: Scenario, record: RunRecord) -> tuple[dict, list[dict]]
     return per_robot, sorted(pairs, key=lambda p: p["min_distance"])
 
 
+def change_rows(epochs: list[tuple[int, Scenario]], record: RunRecord) -> list[dict]:
+    """Per change that took effect: when, what, who made it, the robots it restarted, and the
+    steps until every restarted dual-mode follower was in X_f (terminal mode) at once (None: not
+    by the end, or before the next change)."""
+    rows = []
+    for n, change in enumerate(record.changes):
+        before, after = epochs[n][1], epochs[n + 1][1]
+        again = restarted(before, after, change)
+        dual = [record.robot_ids.index(r) for r in again if after.robot(r).controller == "dual-mode"]
+        end = record.changes[n + 1].at if n + 1 < len(record.changes) else record.steps
+        settled = next((k for k in range(change.at, end) if all(record.modes[k][j] == "terminal" for j in dual)), None) if dual else None
+        rows.append({"change": n + 1, "step": change.at, "t": change.at * after.dt, "kind": change.kind, "origin": change.origin,
+                     "note": change.note, "robots": change.robots, "restarted": list(again),
+                     "steps_to_x_f": None if settled is None else settled - change.at})
+    return rows
+
+
 def build_summary(scenario: Scenario, record: RunRecord, *, mode: str) -> dict:
-    robots = {rid: robot_summary(scenario, record, rid) for rid in record.robot_ids}
+    epochs = record.scenarios(scenario)
+    robots = {rid: robot_summary(scenario, record, rid, epochs) for rid in record.robot_ids}
     per_robot, unsafe = separation(scenario, record)
     for rid, entry in per_robot.items():
         robots[rid]["separation"] = entry
-    gains = string_gains(scenario, record.poses, record.robot_ids)
+    gains = string_gains(epochs[-1][1], record.poses, record.robot_ids)  # (with changes: the graph at the end)
     for rid, entry in gains.items():
         robots[rid]["string"] = entry
     return {
@@ -224,6 +256,7 @@ def build_summary(scenario: Scenario, record: RunRecord, *, mode: str) -> dict:
         "robots": robots,
         "unsafe_pairs": unsafe,
         "string_gain": formation_string_gain(gains),
+        "changes": change_rows(epochs, record),
     }
 
 
@@ -258,6 +291,11 @@ def format_summary(summary: dict) -> str:
                           if r.get("string") and r["string"]["string_gain"] is not None)
         lines.append(f"string gain (peak position error after the root's first manoeuvre / the first follower's): "
                      f"max {gain['max']:.2f} (robot {gain['robot']}); {peaks}")
+    for row in summary.get("changes") or ():
+        settled = "not by its end" if row["steps_to_x_f"] is None else f"every restarted follower in X_f {row['steps_to_x_f']} steps later"
+        robots = "; ".join(f"{rid}: " + ", ".join(f"{k} {v}" for k, v in fields.items()) for rid, fields in row["robots"].items())
+        lines.append(f"change {row['change']} at step {row['step']} ({row['kind']}, {row['origin']}{': ' + row['note'] if row['note'] else ''}): "
+                     f"{robots}; {settled}")
     if (plant := summary.get("plant")) is not None:
         events = ", ".join(f"{reason} {n}" for reason, n in sorted(plant["events"].items())) or "none"
         lines.append(f"plant {plant['kind']}: events at the boundary: {events}")

@@ -219,7 +219,8 @@ def _write_run_info(launch: Launch) -> None:
     run_info = {"run": launch.run_id, "router": launch.endpoint, "listen": launch.listen, "scenario": launch.scenario.name,
                 "scenario_path": str(Path(launch.scenario_path).resolve()), "overrides": list(launch.overrides),
                 "mode": launch.mode, "secure": security is not None,
-                "observer": str(security.observer_config) if security else None, "placement": launch.placement,
+                "observer": str(security.observer_config) if security else None,
+                "operator": str(security.observer_config.with_name("operator.json5")) if security else None, "placement": launch.placement,
                 "live": launch.live}
     partial = launch.run_dir / "run.json.partial"
     partial.write_text(json.dumps(run_info) + "\n")
@@ -234,18 +235,29 @@ def _report(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch
     # the run's outcome is the run's: infrastructure that hangs at close after "done" is a warning
     hung = [c for c in failures if outcome == "done" and not stopped and c.name in INFRASTRUCTURE and c.killed]
     failures = [c for c in failures if c not in hung]
+    # with on_lost = "reparent" a robot's loss is what the scenario says to handle: the run goes on round it
+    repaired = {c.note.removeprefix("robot ").removesuffix(" lost"): n + 1 for n, c in enumerate(bus.changes) if c.origin == "supervision"}
+    lost = [c for c in failures if scenario.supervision.on_lost == "reparent" and outcome == "done" and not stopped
+            and c.name.startswith("agent-")]
+    failures = [c for c in failures if c not in lost]
     for child in failures:
         where = f" on host {child.host}" if child.host else ""
         print(f"{child.name} (pid {child.pid}{where}) ended with {child.describe_exit()}; log: {child.log_path}", file=sys.stderr)
     warnings = [f"{c.name} (pid {c.pid}) did not close within {c.stop_s or 0:.1f} s of its stop after the run was done: "
                 f"{c.describe_exit()}; its threads at the kill: {c.log_path}" for c in hung]
-    for warning in warnings:
+    handled = []
+    for c in lost:
+        rid = c.name.removeprefix("agent-")
+        how = f"the formation was repaired round it (change {repaired[rid]})" if rid in repaired else "nothing was repaired (see the events)"
+        handled.append(f"{c.name} (pid {c.pid}) ended with {c.describe_exit()} and robot {rid} was lost: {how}; log: {c.log_path}")
+    for warning in warnings + handled:
         print(f"warning: {warning}", file=sys.stderr)
     summary = None
     if bus.clock is not None:
         summary = fleet_summary(scenario, bus, supervisor, watch, mode=launch.mode, run_id=launch.run_id,
                                 outcome=f"stopped by {stopped}" if stopped else outcome)
         summary["teardown_warnings"] = warnings
+        summary["losses_handled"] = handled  # on_lost = "reparent": robots lost, and what was done
         if launch.placement:
             summary["hosts"] = hosts_summary(scenario, bus, hosts, started_at)
         launch.summary_path.write_text(json.dumps(summary, indent=2, default=json_default) + "\n")

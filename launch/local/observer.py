@@ -42,6 +42,7 @@ class BusRecord:
         self.rejections = Rejections(log)
         self.tap = Tap(self.rejections)
         self.record_report = None  # the recorder's RecordReport, once it has closed its file
+        self.changes: list = []  # the run's changes (protocol/scenario/changes.py), as the poses carry them
         self.rows = {"poses": N, **{rid: scenario.plan_length(rid) for rid in self.ids}}
 
     def subscribe(self, session) -> None:
@@ -79,6 +80,8 @@ class BusRecord:
             if message.k > self.progress:
                 self.progress, self.progress_at = message.k, time.monotonic()
             self.poses[message.k] = message.poses
+            if len(message.changes) > len(self.changes):
+                self.changes = list(message.changes)
             for rid, ms in message.cmd_latency_ms.items():
                 if rid in self.latency_ms:
                     self.latency_ms[rid].append(ms)
@@ -123,6 +126,7 @@ class BusRecord:
         record.modes, record.costs, record.solve_ms = self.modes[:ran], self.costs[:ran], self.solve_ms[:ran]
         record.plans = self.plans[:ran]
         record.avoid, record.clearance = self.avoid[:ran], self.clearance[:ran]
+        record.changes = [c for c in self.changes if c.at < ran]
         if self.started_at is not None:
             record.wall_time = (self.finished_at or self.progress_at or self.started_at) - self.started_at
         return record

@@ -37,6 +37,7 @@ def status(run_dir: Path, *, window: float = WINDOW, out=sys.stdout) -> int:
     rows = {"poses": len(ids), **{rid: scenario.plan_length(rid) for rid in ids}}
     newest: dict[str, object] = {}
     poses_k = [-1]
+    changes: list = []  # the run's changes, as the newest poses carry them
     lock = threading.Lock()
     rejections = Rejections(logging.getLogger("fleet ctl"))  # a bad message is counted and left out
 
@@ -50,6 +51,8 @@ def status(run_dir: Path, *, window: float = WINDOW, out=sys.stdout) -> int:
                 newest[subject] = message
             elif family == "poses":
                 poses_k[0] = max(poses_k[0], message.k)
+                if len(message.changes) > len(changes):
+                    changes[:] = message.changes
 
     try:
         session = observer_session(info.get("observer"), info["router"], timeout=CONNECT_S)
@@ -69,6 +72,13 @@ def status(run_dir: Path, *, window: float = WINDOW, out=sys.stdout) -> int:
     if poses_k[0] < 0 and not newest:
         print(f"fleet ctl: nothing heard from run {info['run']} in {window:g} s: it has ended or not begun", file=sys.stderr)
         return 1
+    from protocol.scenario.changes import apply
+
+    for change in changes:
+        if change.at <= poses_k[0]:
+            scenario = apply(scenario, change)
+    for n, change in enumerate(changes):
+        print(f"change {n + 1}{' (to come)' if change.at > poses_k[0] else ''}: {change.describe()}", file=out)
     print(f"run {info['run']} ({scenario.name}, {info.get('mode')}): step {poses_k[0]} of {scenario.steps}, "
           f"t = {max(poses_k[0], 0) * scenario.dt:.2f}; {len(alive)} of {len(ids)} robots alive", file=out)
     print(f"{'robot':>8} {'leader':>8} {'alive':>5} {'mode':>9} {'avoid':>7} {'|e| pos':>8} {'e theta':>8} {'step':>6}", file=out)

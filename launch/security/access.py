@@ -9,12 +9,14 @@ router configuration with user-password authentication and access control, deny 
     robot-<j>          may put on fleet/<run>/robot/<j>/** and declare only its own token
     recorder           may declare its own token (so the world can wait for it) and put its report
                        (fleet/<run>/recorder/**: what the recording holds and misses)
+    operator           may ask the world for a change (a query on fleet/<run>/operator/**), which
+                       the world alone answers (it alone may declare that queryable)
     launcher, observer may only subscribe
 
 Everything is written into <run dir>/security/ with mode 0600: the password dictionary, the
 router's configuration, one credentials file per user (JSON: user, password) and
 observer.json5, a complete Zenoh client configuration for watching the run live with any
-Zenoh tool.
+Zenoh tool, and operator.json5, the same for the operator (`fleet ctl RUN_DIR reshape | route`).
 
 Over several hosts (launch/hosts/remote.py) each host H runs its own router, which its pieces join
 with their own credentials and which applies the same rules to them (`host_router`); it joins
@@ -64,7 +66,10 @@ def rights(run: str, piece: str) -> list[tuple[str, str]]:
     """(message, key) a piece may send: "world", "recorder", a robot id; nothing for the others."""
     prefix = f"fleet/{run}"
     if piece == "world":
-        return [("put", f"{prefix}/world/**"), ("liveliness_token", f"{prefix}/alive/world/**")]
+        return [("put", f"{prefix}/world/**"), ("liveliness_token", f"{prefix}/alive/world/**"),
+                ("declare_queryable", f"{prefix}/operator/**")]
+    if piece == "operator":
+        return [("query", f"{prefix}/operator/**")]
     if piece == "recorder":
         return [("put", f"{prefix}/recorder/**"), ("liveliness_token", f"{prefix}/alive/recorder/**")]
     if piece in ("launcher", "observer"):
@@ -96,6 +101,9 @@ def access_control(run: str, users: dict[str, list[str]], *, hosts: list[str] = 
         for n, message in enumerate(sorted({m for m, _ in granted})):
             rules.append(rule(f"{user}-{message}", ["ingress"], [message], sorted({k for m, k in granted if m == message})))
         ids = [f"{user}-{m}" for m in sorted({m for m, _ in granted})]
+        if "world" in pieces:  # the operator's queries reach the world
+            rules.append(rule(f"{user}-queries", ["egress"], ["query"], [f"{prefix}/operator/**"]))
+            ids.append(f"{user}-queries")
         if ids:
             policies.append({"id": user, "rules": ids, "subjects": [user]})
     subjects = [{"id": u, "usernames": [u]} for u in names]
@@ -151,7 +159,7 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str, 
     elsewhere = {piece for pieces in placement.values() for piece in pieces}
     directory = run_dir / "security"
     directory.mkdir(mode=0o700, exist_ok=True)
-    every = ["world", "recorder", "launcher", "observer", *(f"robot-{r}" for r in robot_ids)]
+    every = ["world", "recorder", "launcher", "observer", "operator", *(f"robot-{r}" for r in robot_ids)]
     passwords = {u: secrets.token_urlsafe(24) for u in [*every, "router", *(f"router-{h}" for h in placement)]}
     local = {u: [_piece(u)] for u in every if _piece(u) not in elsewhere}
     users = {**local, **{f"router-{h}": list(pieces) for h, pieces in placement.items()}}
@@ -181,6 +189,9 @@ def make_security(run_dir: Path, run: str, robot_ids: list[str], endpoint: str, 
     if tls is not None:
         observer["transport"]["link"] = {"tls": tls}
     observer_config = write_private(run_dir / "observer.json5", json.dumps(observer, indent=1) + "\n")
+    operator = json.loads(json.dumps(observer))
+    operator["transport"]["auth"]["usrpwd"] = {"user": "operator", "password": passwords["operator"]}
+    write_private(run_dir / "operator.json5", json.dumps(operator, indent=1) + "\n")
     return Security(directory, router_config, credentials, observer_config, passwords, zid, dict(host_passwords or {}))
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -38,6 +38,7 @@ class RobotConfig:
     tracking: TrackingParams | None = None
     safety_radius: float = 3.0  # the robot's safety circle (two robots keep the sum of theirs apart)
     route: Route | None = None  # a waypoint root's path (controller "waypoints")
+    start_step: int = 0  # the step its script's time 0 is, or its route starts from its pose at (a route changed mid-run)
 
     @property
     def avoid(self) -> AvoidParams | None:
@@ -60,6 +61,7 @@ class Obstacle:
 # leader's decisions as its followers receive them), "cmd" (decisions as the world receives them)
 LINK_FAMILIES = ("pose", "plan", "cmd")
 RESTART_POLICIES = ("never", "on-failure")
+ON_LOST = ("hold", "reparent")
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,9 @@ class Supervision:
     max_restarts: int = 3  # at most this many restarts ...
     window: float = 60.0  # ... within this many seconds, then give up and report
     rejoin_within: float = 5.0  # s: real time, how long an agent that lost sight of the world waits for it to come back
+    # a robot gone for rejoin_within (real time): "hold" (its followers hold its last plans, degraded) or
+    # "reparent" (the world repairs the formation round it: world/repair.py)
+    on_lost: str = "hold"
 
 
 @dataclass(frozen=True)
@@ -199,6 +204,8 @@ class Scenario:
     placement: tuple[tuple[str, tuple[str, ...]], ...] = ()  # (host, pieces): where `fleet run` starts them
     obstacles: tuple[Obstacle, ...] = ()
     plant: Plant = Plant()
+    changes: tuple = ()  # [[change]]: timed changes (protocol/scenario/changes.py), in the order of their steps
+    raw: dict | None = field(default=None, compare=False, repr=False)  # the tables it was parsed from (a change edits them)
 
     def host_of(self, piece: str) -> str | None:
         """The host a piece (a robot id, "world" or "recorder") is placed on; None: the launcher's."""

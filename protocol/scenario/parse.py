@@ -22,6 +22,8 @@ to the raw tables before validation; `robots.<id>.<key>` addresses a robot by it
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from typing import Any
 
 from agents.formation import Edge, FormationError, FormationGraph
@@ -40,6 +42,7 @@ from protocol.scenario.fields import (
 )
 from protocol.scenario.model import (
     LINK_FAMILIES,
+    ON_LOST,
     PIECES,
     RESTART_POLICIES,
     Faults,
@@ -58,7 +61,8 @@ from protocol.scenario.robots import ROOT_CONTROLLERS, SECTION_KEYS, robot_confi
 
 def parse(raw: dict) -> Scenario:
     """Validate raw TOML tables into a Scenario."""
-    check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement", "obstacles", "plant", "recording"), "")
+    check_keys(raw, ("scenario", "defaults", "robots", "faults", "supervision", "placement", "obstacles", "plant", "recording",
+                     "change"), "")
     head = as_table(require(raw, "scenario", "scenario"), "scenario")
     check_keys(head, ("name", "description", "dt", "duration"), "scenario")
     name = as_string(require(head, "name", "scenario.name"), "scenario.name")
@@ -90,13 +94,18 @@ def parse(raw: dict) -> Scenario:
     scenario = Scenario(name=name, description=description, dt=dt, duration=duration, robots=robots, graph=graph,
                         faults=_faults(raw.get("faults", {}), ids), supervision=_supervision(raw.get("supervision", {})),
                         placement=parse_placement(raw.get("placement", {}), ids), obstacles=_obstacles(raw.get("obstacles", [])),
-                        plant=parse_plant(raw.get("plant", {}), [r.id for r in robots]), recording=_recording(raw.get("recording", {})))
+                        plant=parse_plant(raw.get("plant", {}), [r.id for r in robots]), recording=_recording(raw.get("recording", {})),
+                        raw=copy.deepcopy(raw))
     check_ranges(scenario, robots_raw)
     for r in robots:
         if r.leader is not None and r.mpc is not None:
             available = scenario.plan_length(r.leader)
             if r.mpc.horizon > available:
                 raise ScenarioError(f"robots.{r.id}.mpc.H", f"{r.mpc.horizon} exceeds the plan length {available} of its leader {r.leader!r}")
+    if "change" in raw:
+        from protocol.scenario.changes import parse_changes
+
+        scenario = dataclasses.replace(scenario, changes=parse_changes(raw["change"], scenario))
     return scenario
 
 
@@ -179,7 +188,7 @@ def parse_placement(raw: Any, ids: set[str], where: str = "placement") -> tuple[
 
 def _supervision(raw: Any) -> Supervision:
     table = as_table(raw, "supervision")
-    check_keys(table, ("restart", "max_restarts", "window", "rejoin_within"), "supervision")
+    check_keys(table, ("restart", "max_restarts", "window", "rejoin_within", "on_lost"), "supervision")
     restart = as_string(table.get("restart", "never"), "supervision.restart")
     if restart not in RESTART_POLICIES:
         raise ScenarioError("supervision.restart", f"must be one of {', '.join(RESTART_POLICIES)}, got {restart!r}")
@@ -190,7 +199,10 @@ def _supervision(raw: Any) -> Supervision:
     rejoin = as_number(table.get("rejoin_within", 5.0), "supervision.rejoin_within")
     if rejoin < 0:
         raise ScenarioError("supervision.rejoin_within", f"must be >= 0 seconds, got {rejoin}")
-    return Supervision(restart=restart, max_restarts=max_restarts, window=window, rejoin_within=rejoin)
+    on_lost = as_string(table.get("on_lost", "hold"), "supervision.on_lost")
+    if on_lost not in ON_LOST:
+        raise ScenarioError("supervision.on_lost", f"must be one of {', '.join(ON_LOST)}, got {on_lost!r}")
+    return Supervision(restart=restart, max_restarts=max_restarts, window=window, rejoin_within=rejoin, on_lost=on_lost)
 
 
 def _recording(raw: Any) -> RecordingConfig:

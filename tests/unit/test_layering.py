@@ -17,7 +17,7 @@ LAYERS = (
     ("model", ("world", "world.model", "world.buffered")),  # the unicycle (1), written once; compiled CasADi calls
     ("controllers", ("agents",)),  # pure control code and its parameters
     ("contract", ("protocol",)),  # keys, messages, the bus, process lifecycle, the scenario
-    ("pieces", ("agents.factory", "agents.process", "world.process", "world.recording", "world.ros2")),  # what a process runs
+    ("pieces", ("agents.factory", "agents.process", "world.process", "world.repair", "world.recording", "world.ros2")),  # what a process runs
     ("launch", ("launch", "bench")),  # the `fleet` command: orchestration, hosts, security, analysis
 )
 

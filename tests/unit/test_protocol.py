@@ -12,12 +12,14 @@ import pytest
 
 from protocol.keys import Keys
 from protocol.messages import MAX_PAYLOAD, Clock, Decision, MessageError, Pose, Poses, RecordReport, decode, encode, now_ns
+from protocol.scenario.changes import Change
 
 ERRORS = {"dx": 0.1, "dy": -0.2, "dtheta": 0.01, "l": 0.3, "eta": -0.02}
 PLAN = np.array([(30.0 + m, 0.1 * m) for m in range(6)])
 SAMPLES = {  # (message, key subject, rows)
     "pose": (Pose(k=3, t=0.6, sender="world", stamp_ns=now_ns(), robot="2", pose=(1.0, -2.5, 0.3), u_applied=(30.0, 0.1),
-                  measured={"1": (21.0, -2.0, 0.25)}), "2", None),
+                  measured={"1": (21.0, -2.0, 0.25)},
+                  changes=(Change(at=10, robots={"2": {"leader": "1", "setpoint": [-20.0, 5.0]}}, origin="operator"),)), "2", None),
     "poses": (Poses(k=3, t=0.6, sender="world", stamp_ns=now_ns(), poses=np.arange(15.0).reshape(5, 3) / 7,
                     applied=np.arange(10.0).reshape(5, 2) / 3, cmd_latency_ms={"1": 0.4, "2": 0.5}), "world", 5),
     "decision": (Decision(k=3, t=0.6, sender="2", stamp_ns=now_ns(), u=(30.0, -0.3), plan=PLAN, mode="mpc", cost=1.5,
@@ -138,3 +140,12 @@ def test_a_stop_that_lands_inside_decoding_is_not_taken_for_a_bad_message(monkey
     monkeypatch.setattr(msgpack, "unpackb", interrupted)
     with pytest.raises(Stop):
         decode(b"\x80", expect="pose", subject="1")
+
+
+def test_a_pose_with_a_bad_change_is_rejected():
+    good = _body("pose")
+    change = good["changes"][0]
+    for bad in ({**change, "at": "10"}, {**change, "kind": "teleport"}, {**change, "robots": {"2": {"pose": [0.0, 0.0, 0.0]}}},
+                {**change, "extra": 1}, "reshape"):
+        assert _reason(msgpack.packb({**good, "changes": [bad]}), "pose", "2", None) == "value", bad
+    assert _reason(msgpack.packb({**good, "changes": [change] * 33}), "pose", "2", None) == "value"  # more than a run may have
