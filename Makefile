@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo demo-hosts repeat-hosts demo-ros2 test test-quick bench-solver bench-ros2 bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
+.PHONY: demo demo-live demo-hosts repeat-hosts demo-ros2 test test-quick bench-solver bench-ros2 bench-fleet bench-fleet-quick bench-fleet-avoid bench-chains bench-chatter profile-fleet soak venv clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +54,12 @@ demo: $(STAMP)
 	$(VENV)/bin/fleet compare runs/demo/summary.json runs/demo/reference.json
 	$(VENV)/bin/fleet figures runs/demo
 	@echo "open the recording with: $(VENV)/bin/rerun runs/demo/run.rrd"
+
+# Live operations, walked through in real time (about 95 s): the chain with a spare, served live
+# (`fleet view runs/demo-live` from another terminal), `fleet ctl` status and a reshape to a wedge,
+# a robot killed and the spare taking its slot, the robot started again as the spare.
+demo-live: $(STAMP)
+	$(PY) -m launch.local.demo_live runs/demo-live
 
 # The same chain over three simulated hosts (network namespaces A, B, C; needs root and
 # iproute2): where each robot ran, the cross-host latency, and the bit-for-bit comparison.

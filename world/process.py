@@ -415,7 +415,8 @@ class World:
         for rid, gone_ns in list(self._gone.items()):
             if rid in self.repairs or now - gone_ns < within * 1e9:
                 continue
-            change = repair(self._after[-1] if self._after else self.initial, rid, k + self.lead)
+            change = repair(self._after[-1] if self._after else self.initial, rid, k + self.lead,
+                            alive={r for r in self.ids if self.alive(r)})
             if change is None:
                 self.repairs[rid] = -1
                 self.event(k, f"robot {rid} lost for {within:g} s: nothing to repair "

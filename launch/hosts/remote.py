@@ -133,7 +133,7 @@ class RemoteHost:
         return Forked(pid)
 
     def stop(self, pids: list[int], grace: float) -> None:
-        if self.reachable:
+        if self.reachable and not self._closing:  # (once closed, its daemon has stopped everything of the run, and the session may be gone)
             try:
                 self.request("stop", timeout=grace + 10.0, pids=list(pids), grace=grace)
             except RuntimeError as error:

@@ -236,7 +236,7 @@ def _report(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch
     hung = [c for c in failures if outcome == "done" and not stopped and c.name in INFRASTRUCTURE and c.killed]
     failures = [c for c in failures if c not in hung]
     # with on_lost = "reparent" a robot's loss is what the scenario says to handle: the run goes on round it
-    repaired = {c.note.removeprefix("robot ").removesuffix(" lost"): n + 1 for n, c in enumerate(bus.changes) if c.origin == "supervision"}
+    repaired = {c.note.split()[1]: n + 1 for n, c in enumerate(bus.changes) if c.origin == "supervision" and " lost" in c.note}
     lost = [c for c in failures if scenario.supervision.on_lost == "reparent" and outcome == "done" and not stopped
             and c.name.startswith("agent-")]
     failures = [c for c in failures if c not in lost]

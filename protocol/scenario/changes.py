@@ -5,7 +5,7 @@ scenario's own form:
 
     [robots.4]                  # reshape: a new leader and/or set point
     leader = "2"
-    setpoint = [-20.0, 0.0]     # (or polar_setpoint = [l, eta])
+    setpoint = [-20.0, 0.0]     # (or polar_setpoint = [l, eta]); spare = true | false
 
     [robots.1]                  # route: a root's script or waypoints from the change's step on
     script = [[30.0, 0.1, 5.0], [30.0, 0.0, 30.0]]
@@ -39,7 +39,7 @@ from protocol.scenario.fields import ScenarioError, as_integer, as_string, as_ta
 from protocol.scenario.model import Scenario
 
 KINDS = ("reshape", "route", "repair")  # a repair: the supervision's reshape after a loss (on_lost = "reparent")
-RESHAPE_KEYS = ("leader", "setpoint", "polar_setpoint")
+RESHAPE_KEYS = ("leader", "setpoint", "polar_setpoint", "spare")
 ROUTE_KEYS = ("script", "waypoints", "speed", "gap")
 LEAD_STEPS = 5  # a change is announced at least this many steps before it takes effect (the robots subscribe to new leaders)
 LEAD_S = 1.5  # s of wall time, in real time: and at least this long before (a robot parses the changed scenario, ~0.5 s

@@ -38,6 +38,7 @@ class RobotConfig:
     tracking: TrackingParams | None = None
     safety_radius: float = 3.0  # the robot's safety circle (two robots keep the sum of theirs apart)
     route: Route | None = None  # a waypoint root's path (controller "waypoints")
+    spare: bool = False  # outside the formation, trailing its leader, until it takes a lost robot's slot
     start_step: int = 0  # the step its script's time 0 is, or its route starts from its pose at (a route changed mid-run)
 
     @property

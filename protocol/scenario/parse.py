@@ -98,6 +98,8 @@ def parse(raw: dict) -> Scenario:
                         raw=copy.deepcopy(raw))
     check_ranges(scenario, robots_raw)
     for r in robots:
+        if r.leader is not None and robot_by_id(robots, r.leader).spare:
+            raise ScenarioError(f"robots.{r.id}.leader", f"robot {r.leader} is a spare: no robot follows a spare until it takes a slot")
         if r.leader is not None and r.mpc is not None:
             available = scenario.plan_length(r.leader)
             if r.mpc.horizon > available:

@@ -47,7 +47,7 @@ TRACKING_KEYS = ("k", "d", "leader_v", "leader_w")
 SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised")
 SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "tracking": TRACKING_KEYS, "safety": SAFETY_KEYS}
 ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
-               "limits", "mpc", "robust", "sbc", "tracking", "safety")
+               "limits", "mpc", "robust", "sbc", "tracking", "safety", "spare")
 ROUTE_GAP = 10.0  # default gap of a waypoint root behind its virtual target
 
 
@@ -230,7 +230,18 @@ def robot_config(raw: Any, index: int, defaults: dict, dt: float) -> RobotConfig
     return RobotConfig(
         id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
         limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, tracking=tracking, safety_radius=radius, route=route,
+        spare=_spare(table, where, leader),
     )
+
+
+def _spare(table: dict, where: str, leader: str | None) -> bool:
+    """spare = true: a follower outside the formation, which takes a lost robot's slot (on_lost = "reparent")."""
+    spare = table.get("spare", False)
+    if not isinstance(spare, bool):
+        raise ScenarioError(f"{where}.spare", f"must be true or false, got {describe(spare)}")
+    if spare and leader is None:
+        raise ScenarioError(f"{where}.spare", "a root cannot be a spare (a spare follows, trailing, until it takes a slot)")
+    return spare
 
 
 def _setpoint(table: dict, where: str) -> SetPoint | None:

@@ -151,3 +151,26 @@ def test_a_lost_robot_that_comes_back_rejoins_at_its_slot(tmp_path):
     assert back["robots"] == {"4": {"leader": "3", "setpoint": [-20.0, 0.0]}} and back["note"] == "robot 3 back: it rejoins at its slot"
     assert summary["robots"]["4"]["leader"] == "3" and "3" in summary["rejoined_robots"]
     _in_chain_criteria(summary, "2345")
+
+
+def test_a_spare_takes_a_lost_robots_slot(tmp_path):
+    """Robot 6, a spare trailing beside the chain (25 to the left of robot 3's slot), takes robot
+    3's slot when robot 3 is lost, and robot 4 follows it: 1-2-6-4-5 in the chain criteria."""
+    raw = load_raw(scenario_path("paper-c-chain5"))
+    raw["robots"].append({"id": "6", "pose": [-46.0, 29.0, 0.15], "leader": "2", "setpoint": [-20.0, 25.0],
+                          "controller": "dual-mode", "spare": True})
+    path = tmp_path / "chain5-spare.toml"
+    path.write_text(dumps(raw))
+    args = (*REALTIME, "--set", "scenario.duration=30.0", *STRAIGHT, "--set", "supervision.on_lost='reparent'",
+            "--set", "supervision.rejoin_within=0.5")
+    with FleetUnderTest(tmp_path / "run", str(path), *args) as fleet:
+        fleet.wait_step(30)
+        fleet.kill("agent-3")
+        rc, err = fleet.finish()
+    assert rc == 0, err[-2000:]
+    summary = fleet.summary
+    (row,) = summary["changes"]
+    assert row["robots"] == {"6": {"leader": "2", "setpoint": [-20.0, 0.0], "spare": False}, "4": {"leader": "6"}}, row
+    assert row["note"] == "robot 3 lost; spare 6 takes its slot" and row["steps_to_x_f"] is not None, row
+    assert summary["robots"]["6"]["leader"] == "2" and summary["robots"]["4"]["leader"] == "6"
+    _in_chain_criteria(summary, "2645")

@@ -139,6 +139,31 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
     assert any(e.startswith("robot 3 back (instance B-") for e in events), events
 
 
+def test_a_host_cut_for_longer_than_rejoin_within_is_repaired_round(tmp_path):
+    """on_lost = "reparent": host B (robot 3) cut for 2 s, rejoin_within 0.5 s. Robot 4 (host C)
+    is re-parented to robot 2 (host A) within rejoin_within and the lead; robot 3, which lost
+    the world for longer than it waits, exits; the chain 1-2-4-5 re-forms and the run exits 0."""
+    args = (*REALTIME, "--set", "scenario.duration=16.0", "--set", "robots.1.script=[[30.0, 0.0, 30.0]]",
+            "--set", "supervision.on_lost='reparent'", "--set", "supervision.rejoin_within=0.5")
+    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *args) as fleet:
+        fleet.wait_started()
+        time.sleep(4.0)
+        fleet.net.cut("B")
+        time.sleep(2.0)
+        fleet.net.restore("B")
+        rc = fleet.finish()
+    fleet.assert_clean()
+    assert rc == 0, fleet.err[-3000:]
+    summary = fleet.summary
+    (row,) = summary["changes"]
+    assert row["kind"] == "repair" and row["robots"] == {"4": {"leader": "2", "setpoint": [-20.0, 0.0]}}, row
+    assert row["step"] - summary["lost_robots"]["3"] <= 5 + 15 + 3, (row, summary["lost_robots"])  # rejoin_within, the lead, a margin
+    assert summary["robots"]["4"]["leader"] == "2" and "3" not in summary["rejoined_robots"]
+    for rid in ("2", "4", "5"):
+        error = summary["robots"][rid]["final_error"]
+        assert abs(error["dx"]) < 0.5 and abs(error["dy"]) < 0.5, (rid, error)
+
+
 def test_a_recorder_cut_off_for_a_while_names_the_steps_its_recording_lacks(tmp_path):
     with HostedFleet(tmp_path, CHAIN, {"B": "recorder", "C": "4,5"}, *REALTIME, "--set", "scenario.duration=9.0") as fleet:
         started = fleet.wait_started()

@@ -125,3 +125,40 @@ def test_changes_leave_the_scenario_they_change_untouched():
     scenario = parse(copy.deepcopy(raw))
     apply(scenario, read_change({"robots": WEDGE}, at=10, kind="reshape"))
     assert scenario.raw == raw and scenario.robot("3").leader == "2"
+
+
+def _with_spare(raw: dict) -> dict:
+    raw["robots"].append({"id": "6", "pose": [-46.0, 29.0, 0.15], "leader": "2", "setpoint": [-20.0, 25.0],
+                          "controller": "dual-mode", "spare": True})
+    return raw
+
+
+def test_a_spare_takes_a_lost_robots_slot_and_the_robot_back_becomes_the_spare():
+    scenario = parse(_with_spare(chain()))
+    assert scenario.robot("6").spare and not scenario.robot("3").spare
+    fixed = repair(scenario, "3", 80)
+    assert fixed.robots == {"6": {"leader": "2", "setpoint": [-20.0, 0.0], "spare": False}, "4": {"leader": "6"}}, fixed.robots
+    after = apply(scenario, fixed)
+    assert not after.robot("6").spare and after.robot("4").leader == "6" and after.graph.followers_of("3") == ()
+    assert repair(scenario, "3", 80, alive={"1", "2", "4", "5"}).robots == {"4": {"leader": "2", "setpoint": [-20.0, 0.0]}}  # the spare is gone too
+    back = rejoin(scenario, after, fixed, 120, "3")
+    assert back.robots == {"3": {"leader": "2", "setpoint": [-20.0, 25.0], "spare": True}}
+    again = apply(after, back)
+    assert again.robot("3").spare and again.robot("3").setpoint.cartesian == (-20.0, 25.0)
+    assert repair(scenario, "6", 80) is None  # a lost spare: nothing to repair
+    # the spare follows the lost robot itself: it takes that robot's place, and does not follow itself
+    leading = apply(scenario, read_change({"robots": {"6": {"leader": "3", "setpoint": [-20.0, 25.0]}}}, at=10, kind="reshape"))
+    assert repair(leading, "3", 80).robots == {"6": {"leader": "2", "setpoint": [-20.0, 0.0], "spare": False}, "4": {"leader": "6"}}
+
+
+def test_a_spare_is_a_follower_nobody_follows():
+    raw = _with_spare(chain())
+    raw["robots"][4]["leader"] = "6"
+    with pytest.raises(ScenarioError, match="is a spare") as error:
+        parse(raw)
+    assert error.value.field == "robots.5.leader"
+    raw = chain()
+    raw["robots"][0]["spare"] = True
+    with pytest.raises(ScenarioError) as error:
+        parse(raw)
+    assert error.value.field == "robots.1.spare"
