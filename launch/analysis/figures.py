@@ -56,7 +56,8 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     ids = [str(x) for x in trace["robot_ids"]]
     run = {"scenario": scenario, "ids": ids, "poses": trace["poses"], "inputs": trace["inputs"],
-           "t": np.arange(trace["inputs"].shape[0] + 1) * scenario.dt, "colours": robot_colours(scenario) / 255.0}
+           "t": np.arange(trace["inputs"].shape[0] + 1) * scenario.dt, "colours": robot_colours(scenario) / 255.0,
+           "epochs": _epochs(run_dir, scenario)}
     written = []
     for name, draw in (("trajectories", _trajectories), ("errors", _errors), ("inputs", _inputs)):
         figure = draw(plt, **run)
@@ -67,6 +68,21 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
             written.append(path)
         plt.close(figure)
     return written
+
+
+def _epochs(run_dir: Path, scenario) -> list:
+    """(first step, scenario in effect) over the run: the run's changes, from its summary (none without one)."""
+    from protocol.scenario.changes import Change, apply
+
+    try:
+        rows = json.loads((run_dir / "summary.json").read_text()).get("changes") or []
+    except (OSError, ValueError):
+        rows = []
+    epochs = [(0, scenario)]
+    for row in rows:
+        change = Change(at=row["step"], robots=row["robots"], kind=row["kind"], origin=row["origin"], note=row["note"])
+        epochs.append((change.at, apply(epochs[-1][1], change)))
+    return epochs
 
 
 def _two_panels(plt, scenario, ylabels, title):
@@ -80,7 +96,7 @@ def _two_panels(plt, scenario, ylabels, title):
     return figure, axes
 
 
-def _trajectories(plt, *, scenario, ids, poses, inputs, t, colours):
+def _trajectories(plt, *, scenario, ids, poses, inputs, t, colours, epochs):
     K, dt = inputs.shape[0], scenario.dt
     figure, ax = plt.subplots(figsize=(9, 6))
     extent = float(np.ptp(poses[:, :, :2].reshape(-1, 2), axis=0).max())
@@ -98,19 +114,29 @@ def _trajectories(plt, *, scenario, ids, poses, inputs, t, colours):
     return figure
 
 
-def _errors(plt, *, scenario, ids, poses, inputs, t, colours):
+def _errors(plt, *, scenario, ids, poses, inputs, t, colours, epochs):
+    """Each follower's errors against the leader and set point in effect at each step (with
+    changes: a dotted line at each change's step; nan where the robot follows nobody)."""
     figure, axes = _two_panels(plt, scenario, ("position error |(dx, dy)|", "heading error dtheta (rad)"), "formation errors")
-    for n, robot in [(n, r) for n, r in enumerate(scenario.robots) if r.leader is not None]:
-        i = ids.index(robot.leader)
-        errors = [formation_errors(poses[k, i], poses[k, n], robot.setpoint.cartesian, robot.setpoint.polar) for k in range(len(t))]
-        axes[0].plot(t, [np.hypot(e["dx"], e["dy"]) for e in errors], color=colours[n], label=f"robot {robot.id}")
+    for n, rid in enumerate(ids):
+        errors = []
+        for k in range(len(t)):
+            robot = next(s for start, s in reversed(epochs) if start <= k).robot(rid)
+            errors.append({"dx": np.nan, "dy": np.nan, "dtheta": np.nan} if robot.leader is None else
+                          formation_errors(poses[k, ids.index(robot.leader)], poses[k, n], robot.setpoint.cartesian, robot.setpoint.polar))
+        if all(np.isnan(e["dx"]) for e in errors):
+            continue
+        axes[0].plot(t, [np.hypot(e["dx"], e["dy"]) for e in errors], color=colours[n], label=f"robot {rid}")
         axes[1].plot(t, [e["dtheta"] for e in errors], color=colours[n])
+    for start, _ in epochs[1:]:
+        for ax in axes:
+            ax.axvline(start * scenario.dt, color="grey", linestyle=":", linewidth=1.0)
     axes[0].set_yscale("symlog", linthresh=1e-2)
     axes[0].legend(fontsize=8, ncol=2)
     return figure
 
 
-def _inputs(plt, *, scenario, ids, poses, inputs, t, colours):
+def _inputs(plt, *, scenario, ids, poses, inputs, t, colours, epochs):
     figure, axes = _two_panels(plt, scenario, ("v (dashed: U)", "w (rad per time unit; x: a jump)"), "inputs against U")
     for n, rid in enumerate(ids):
         axes[0].plot(t[:-1], inputs[:, n, 0], color=colours[n], label=f"robot {rid}", linewidth=1.0)

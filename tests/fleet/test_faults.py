@@ -85,6 +85,7 @@ def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
 
 
 REALTIME = ("--mode", "realtime", "--set", "scenario.dt=0.1")
+FASTER = (*REALTIME, "--rtf", "2")  # 50 ms a step, where a test's figures are not about the wall clock's step
 
 
 def _flood(keys: Keys, ids: list[str], sessions: dict, replay: list, sent: dict[str, int]) -> None:
@@ -109,7 +110,7 @@ def _flood(keys: Keys, ids: list[str], sessions: dict, replay: list, sent: dict[
 
 
 def test_a_killed_follower_is_noticed_and_the_run_goes_on(tmp_path):
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=12.0") as fleet:
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *FASTER, "--set", "scenario.duration=12.0") as fleet:
         fleet.wait_step(40)
         killed_at = fleet.kill("agent-3")
         rc, err = fleet.finish()
@@ -142,7 +143,7 @@ def test_a_stalled_robot_is_caught_by_the_deadline_and_its_stale_messages_reject
 
 
 def test_a_restarted_agent_rejoins_and_its_follower_returns_to_normal(tmp_path):
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=12.0",
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *FASTER, "--set", "scenario.duration=12.0",
                         "--set", "supervision.restart='on-failure'") as fleet:
         fleet.wait_step(40)
         fleet.kill("agent-3")
@@ -154,7 +155,7 @@ def test_a_restarted_agent_rejoins_and_its_follower_returns_to_normal(tmp_path):
     # the new instance took over: robot 3 decided again (a fork from the spawner is back within
     # a step or two, so its follower may not even have had to shift its plan) ...
     telemetry_gap = summary["robots"]["3"]["missing_telemetry"]
-    assert telemetry_gap <= 10, telemetry_gap  # steps without a decision from robot 3: within a second
+    assert telemetry_gap <= 20, telemetry_gap  # steps without a decision from robot 3: within a second (20 steps at --rtf 2)
     # ... and its follower ended on received plans
     runs = summary["robots"]["4"]["leader_input_runs"]
     assert runs[-1][2] == "received", runs

@@ -21,6 +21,7 @@ from tests.support import FLEET, assert_bit_identical, scenario_path, summary_of
 WEDGE = {"2": {"setpoint": [-20.0, 12.0]}, "3": {"leader": "1", "setpoint": [-20.0, -12.0]},
          "4": {"leader": "2", "setpoint": [-20.0, 12.0]}, "5": {"leader": "3", "setpoint": [-20.0, -12.0]}}
 REALTIME = ("--mode", "realtime", "--rtf", "2")
+FASTER = ("--mode", "realtime", "--rtf", "3")  # 67 ms a step: the chain's robots decide in a few ms
 STRAIGHT = ("--set", "robots.1.script=[[30.0, 0.0, 60.0]]")  # the chain re-forms on a straight: the chain criteria apply at the end
 
 
@@ -70,6 +71,9 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
 
     with FleetUnderTest(run_dir, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0", *STRAIGHT) as fleet:
         fleet.wait_step(20)
+        at = fleet.step + 40  # ahead of the lead (15 steps here) with room for a slow machine
+        accepted = ctl("reshape", wedge, "--at", at)
+        assert accepted.returncode == 0 and f"takes effect at step {at}" in accepted.stdout, accepted.stderr
         for name in bad:
             refused = ctl("reshape", tmp_path / name)
             assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1, (name, refused.stderr)
@@ -82,18 +86,16 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
             assert list(session.get(Keys(fleet.info["run"]).operator_change, payload=request, timeout=2.0)) == []
         finally:
             session.close()
-        accepted = ctl("reshape", wedge, "--at", 100)
-        assert accepted.returncode == 0 and "takes effect at step 100" in accepted.stdout, accepted.stderr
-        fleet.wait_step(105)
+        fleet.wait_step(at + 1)
         status = ctl("status")
         assert status.returncode == 0, status.stderr
-        leaders = {line.split()[0]: line.split()[1] for line in status.stdout.splitlines()[3:]}
-        assert leaders == {"1": "-", "2": "1", "3": "1", "4": "2", "5": "3"}, status.stdout
+        rows = [line.split() for line in status.stdout.splitlines() if line.split() and line.split()[0] in "12345"]
+        assert {row[0]: row[1] for row in rows} == {"1": "-", "2": "1", "3": "1", "4": "2", "5": "3"}, status.stdout
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
     summary = fleet.summary
     (row,) = summary["changes"]  # the refused ones changed nothing
-    assert row["step"] == 100 and row["origin"] == "operator" and row["robots"] == WEDGE
+    assert row["step"] == at and row["origin"] == "operator" and row["robots"] == WEDGE
     assert row["steps_to_x_f"] is not None, row
     assert summary["late_commands"] == {rid: 0 for rid in "12345"}, summary["late_commands"]
     _in_chain_criteria(summary, "2345")
@@ -102,7 +104,7 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
 def test_a_lost_robot_is_repaired_round(tmp_path):
     """Robot 3 killed: robot 4 takes its slot behind robot 2 within rejoin_within and the
     announcement's lead, the chain 1-2-4-5 re-forms, the run exits 0 and reports the repair."""
-    args = (*REALTIME, "--set", "scenario.duration=30.0", *STRAIGHT, "--set", "supervision.on_lost='reparent'",
+    args = (*FASTER, "--set", "scenario.duration=24.0", *STRAIGHT, "--set", "supervision.on_lost='reparent'",
             "--set", "supervision.rejoin_within=0.5")
     with FleetUnderTest(tmp_path, "paper-c-chain5", *args) as fleet:
         fleet.wait_step(30)
@@ -115,7 +117,7 @@ def test_a_lost_robot_is_repaired_round(tmp_path):
     (row,) = summary["changes"]
     assert row["kind"] == "repair" and row["robots"] == {"4": {"leader": "2", "setpoint": [-20.0, 0.0]}}, row
     scenario = parse(load_raw(scenario_path("paper-c-chain5")))
-    within = lead_steps(scenario, "realtime", 2.0) + math.ceil(0.5 * 2.0 / scenario.dt) + 3  # the lead, rejoin_within, a margin
+    within = lead_steps(scenario, "realtime", 3.0) + math.ceil(0.5 * 3.0 / scenario.dt) + 3  # the lead, rejoin_within, a margin
     assert row["step"] - lost_at <= within, (row["step"], lost_at, within)
     assert summary["robots"]["4"]["leader"] == "2" and summary["robots"]["5"]["leader"] == "4"
     assert row["steps_to_x_f"] is not None, row
@@ -161,7 +163,7 @@ def test_a_spare_takes_a_lost_robots_slot(tmp_path):
                           "controller": "dual-mode", "spare": True})
     path = tmp_path / "chain5-spare.toml"
     path.write_text(dumps(raw))
-    args = (*REALTIME, "--set", "scenario.duration=30.0", *STRAIGHT, "--set", "supervision.on_lost='reparent'",
+    args = (*FASTER, "--set", "scenario.duration=24.0", *STRAIGHT, "--set", "supervision.on_lost='reparent'",
             "--set", "supervision.rejoin_within=0.5")
     with FleetUnderTest(tmp_path / "run", str(path), *args) as fleet:
         fleet.wait_step(30)
