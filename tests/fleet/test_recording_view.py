@@ -11,7 +11,7 @@ import pytest
 from launch.local.supervisor import free_port
 from protocol.scenario import load
 from tests.fleet.support import read_events
-from tests.fleet.viewer import CHROMIUM, screenshots
+from tests.fleet.viewer import CHROMIUM, Browser
 from tests.support import FLEET, scenario_path
 from world.recording.blueprint import AVOID_PLOT, CONTROL_PLOTS, ERROR_PLOTS, FLEET_PLOTS, blueprint, follow_extent
 from world.recording.palette import robot_colours
@@ -85,6 +85,16 @@ def test_the_world_view_holds_every_robot_at_every_step_of_the_chains(chain_run)
         assert (around >= low - margin).all() and (around <= high + margin).all(), scenario.name
 
 
+@pytest.fixture(scope="module")
+def browser():
+    """One headless Chromium for the module's recordings (each viewer start compiles the viewer's wasm anew, 6-9 s;
+    the browser's own start is saved)."""
+    if CHROMIUM is None:
+        pytest.skip("Debian's chromium is not installed (make installs it where apt-get and root are there)")
+    with Browser(free_port()) as b:
+        yield b
+
+
 def colour_pixels(png: bytes, colours: np.ndarray, box=None, tolerance: int = 12) -> list[int]:
     """How many pixels of the image (or of box: x0, y0, x1, y1) have each colour, within tolerance
     per channel after scaling: the viewer draws a robot's dot a little darker at its centre, so a
@@ -103,7 +113,7 @@ def colour_pixels(png: bytes, colours: np.ndarray, box=None, tolerance: int = 12
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make installs it where apt-get and root are there)")
-def test_the_web_viewer_shows_every_robot_at_the_start_middle_and_end(chain_run):
+def test_the_web_viewer_shows_every_robot_at_the_start_middle_and_end(chain_run, browser):
     """Rerun's web viewer on loopback, screenshotted by headless Chromium with its time cursor at
     the end (where the viewer opens), 0 and 30 s of the demo's chain: each of the five robots' colours in the world view (a
     blank or loading viewer has none of them), and the followers' plots drawn in their colours."""
@@ -115,8 +125,8 @@ def test_the_web_viewer_shows_every_robot_at_the_start_middle_and_end(chain_run)
         return (all(n >= 10 for n in colour_pixels(png, colours, WORLD_VIEW))
                 and all(n >= 50 for n in colour_pixels(png, colours[1:], PLOTS_AREA)))
 
-    shots = screenshots(chain_run / "run.rrd", chain_run / "viewer.png", (free_port(), free_port(), free_port()), ready=ready,
-                        times=(0.0, 30.0))  # and the end, where the viewer opens
+    shots = browser.screenshots(chain_run / "run.rrd", chain_run / "viewer.png", (free_port(), free_port()), ready=ready,
+                                times=(0.0, 30.0))  # and the end, where the viewer opens
     for shot in shots:
         png = shot.read_bytes()
         assert all(n >= 10 for n in colour_pixels(png, colours, WORLD_VIEW)), (shot.name, colour_pixels(png, colours, WORLD_VIEW))
@@ -127,7 +137,7 @@ def test_the_web_viewer_shows_every_robot_at_the_start_middle_and_end(chain_run)
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (make installs it where apt-get and root are there)")
-def test_a_64_robot_recording_reads_at_fleet_level(tmp_path):
+def test_a_64_robot_recording_reads_at_fleet_level(tmp_path, browser):
     """64 robots in process (`fleet run --in-process --record`): the world view holds the root's
     colour, the last robot's and every 7th's between them at the start, middle and end; the plots
     shown are the fleet's (their median, worst and share colours); at most 3 events per robot in
@@ -151,7 +161,7 @@ def test_a_64_robot_recording_reads_at_fleet_level(tmp_path):
         return (all(n >= 3 for n in colour_pixels(png, np.array(sampled), WORLD_VIEW, tolerance=8))
                 and all(n >= 100 for n in colour_pixels(png, fleet_colours, PLOTS_AREA)))
 
-    shots = screenshots(rrd, tmp_path / "viewer64.png", (free_port(), free_port(), free_port()), ready=ready, times=(0.0, 7.5))
+    shots = browser.screenshots(rrd, tmp_path / "viewer64.png", (free_port(), free_port()), ready=ready, times=(0.0, 7.5))
     for shot in shots:
         png = shot.read_bytes()
         found = colour_pixels(png, np.array(sampled), WORLD_VIEW, tolerance=8)

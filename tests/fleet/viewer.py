@@ -26,74 +26,97 @@ def _wait_http(url: str, timeout: float) -> bytes:
             time.sleep(0.2)
 
 
-def screenshots(rrd: Path, out: Path, ports: tuple[int, int, int], *, ready, timeout: float = 90.0,
-                times: tuple[float, ...] = ()) -> list[Path]:
-    """Open rrd in the web viewer (gRPC, web and DevTools ports on 127.0.0.1) and screenshot it
-    until ready(png bytes) or timeout, once loaded (the viewer puts its time cursor at the end:
-    `out`) and then with its cursor at each of `times` (s of sim_time: out's stem with the time
-    added); returns their paths. Every screenshot costs a frame of the software rasterizer
-    (2.5-5 s here), so there are few. Stops both processes by PID."""
-    import rerun_cli
-    import websocket
+class Browser:
+    """Headless Chromium on a DevTools port of 127.0.0.1, one page, for as many recordings as
+    a test module shows it (`with Browser(port) as browser: browser.screenshots(...)`)."""
 
-    grpc, web, devtools = ports
-    # the viewer binary itself: `.venv/bin/rerun` is a Python wrapper that runs it as a child, and stopping the
-    # wrapper by its PID left the viewer running (found: a dozen orphaned viewers, each taking 15-35% of a core)
-    rerun = Path(rerun_cli.__file__).resolve().parent / "rerun"
-    viewer = subprocess.Popen([str(rerun), str(rrd), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
-                               "--web-viewer-port", str(web)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    browser = None
-    try:
-        _wait_http(f"http://127.0.0.1:{web}/", 30)
-        browser = subprocess.Popen([CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
-                                    "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--window-size=1600,1000",
-                                    f"--remote-debugging-port={devtools}", "--remote-debugging-address=127.0.0.1",
-                                    f"--remote-allow-origins=http://127.0.0.1:{devtools}", "about:blank"],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        tabs = json.loads(_wait_http(f"http://127.0.0.1:{devtools}/json", 30))
-        page = next(t for t in tabs if t["type"] == "page")
-        ws = websocket.create_connection(page["webSocketDebuggerUrl"], timeout=60, suppress_origin=True)
-        ids = iter(range(1, 10**6))
+    def __init__(self, devtools: int):
+        self.devtools, self.process, self.ws = devtools, None, None
+        self._ids = iter(range(1, 10**6))
 
-        def call(method, **params):
-            n = next(ids)
-            ws.send(json.dumps({"id": n, "method": method, "params": params}))
-            while True:
-                message = json.loads(ws.recv())
-                if message.get("id") == n:
-                    return message
+    def __enter__(self) -> "Browser":
+        import websocket
 
-        call("Emulation.setDeviceMetricsOverride", width=1600, height=1000, deviceScaleFactor=1, mobile=False)
-        source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
-        call("Page.navigate", url=f"http://127.0.0.1:{web}/?url={source}")
-        def shoot(path: Path, at: float | None, deadline: float) -> None:
-            while True:
-                if at is None:
-                    time.sleep(6.0)  # loading (measured 9-15 s from the start): a screenshot before it is drawn costs a frame for nothing
-                else:
-                    _set_time(call, at)  # (and waits for the viewer to draw)
-                png = base64.b64decode(call("Page.captureScreenshot", format="png")["result"]["data"])
-                path.write_bytes(png)
-                if ready(png) or time.monotonic() > deadline:
-                    return
+        self.process = subprocess.Popen([CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+                                         "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--window-size=1600,1000",
+                                         f"--remote-debugging-port={self.devtools}", "--remote-debugging-address=127.0.0.1",
+                                         f"--remote-allow-origins=http://127.0.0.1:{self.devtools}", "about:blank"],
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            tabs = json.loads(_wait_http(f"http://127.0.0.1:{self.devtools}/json", 30))
+            page = next(t for t in tabs if t["type"] == "page")
+            self.ws = websocket.create_connection(page["webSocketDebuggerUrl"], timeout=60, suppress_origin=True)
+            self.call("Emulation.setDeviceMetricsOverride", width=1600, height=1000, deviceScaleFactor=1, mobile=False)
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
 
-        shoot(out, None, time.monotonic() + timeout)  # loaded, the cursor where the viewer puts it: at the end
-        shots = [out]
-        for at in times:
-            shots.append(out.with_name(f"{out.stem}-{at:g}s{out.suffix}"))
-            shoot(shots[-1], at, time.monotonic() + timeout)
-        return shots
-    finally:
-        for process in (browser, viewer):
-            if process is not None:
-                process.terminate()
-                try:
-                    process.wait(10)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait(5)
-        left = _serving(grpc)
-        assert not left, f"viewer processes left on port {grpc}: {left}"
+    def call(self, method, **params):
+        n = next(self._ids)
+        self.ws.send(json.dumps({"id": n, "method": method, "params": params}))
+        while True:
+            message = json.loads(self.ws.recv())
+            if message.get("id") == n:
+                return message
+
+    def __exit__(self, *exc) -> None:
+        if self.ws is not None:
+            self.ws.close()
+        _stop(self.process)
+
+    def screenshots(self, rrd: Path, out: Path, ports: tuple[int, int], *, ready, timeout: float = 90.0,
+                    times: tuple[float, ...] = ()) -> list[Path]:
+        """Open rrd in the web viewer (gRPC and web ports on 127.0.0.1) and screenshot it until
+        ready(png bytes) or timeout, once loaded (the viewer puts its time cursor at the end:
+        `out`) and then with its cursor at each of `times` (s of sim_time: out's stem with the
+        time added); returns their paths. Every screenshot costs a frame of the software
+        rasterizer (2.5-5 s here), so there are few. Stops the viewer by PID."""
+        import rerun_cli
+
+        grpc, web = ports
+        # the viewer binary itself: `.venv/bin/rerun` is a Python wrapper that runs it as a child, and stopping the
+        # wrapper by its PID left the viewer running (found: a dozen orphaned viewers, each taking 15-35% of a core)
+        rerun = Path(rerun_cli.__file__).resolve().parent / "rerun"
+        viewer = subprocess.Popen([str(rerun), str(rrd), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
+                                   "--web-viewer-port", str(web)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            _wait_http(f"http://127.0.0.1:{web}/", 30)
+            source = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+            self.call("Page.navigate", url=f"http://127.0.0.1:{web}/?url={source}")
+
+            def shoot(path: Path, at: float | None, deadline: float) -> None:
+                while True:
+                    if at is None:
+                        time.sleep(6.0)  # loading (measured 9-15 s from the start): a screenshot before it is drawn costs a frame for nothing
+                    else:
+                        _set_time(self.call, at)  # (and waits for the viewer to draw)
+                    png = base64.b64decode(self.call("Page.captureScreenshot", format="png")["result"]["data"])
+                    path.write_bytes(png)
+                    if ready(png) or time.monotonic() > deadline:
+                        return
+
+            shoot(out, None, time.monotonic() + timeout)  # loaded, the cursor where the viewer puts it: at the end
+            shots = [out]
+            for at in times:
+                shots.append(out.with_name(f"{out.stem}-{at:g}s{out.suffix}"))
+                shoot(shots[-1], at, time.monotonic() + timeout)
+            return shots
+        finally:
+            self.call("Page.navigate", url="about:blank")
+            _stop(viewer)
+            left = _serving(grpc)
+            assert not left, f"viewer processes left on port {grpc}: {left}"
+
+
+def _stop(process) -> None:
+    if process is not None:
+        process.terminate()
+        try:
+            process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5)
 
 
 TIME_FIELD = (1490, 986)  # where the collapsed time panel has its current-time field, at 1600 x 1000

@@ -21,6 +21,7 @@ PROBE = [sys.executable, "-m", "tests.hosts.probe"]  # run with cwd=ROOT
 CHAIN = str(scenario_path("paper-c-chain5"))
 CHAIN_PLACEMENT = {"B": "3", "C": "4,5"}
 REALTIME = ("--mode", "realtime", "--set", "scenario.dt=0.1")
+FASTER = (*REALTIME, "--rtf", "2")  # 50 ms a step, where a test's figures are not about the wall clock's step
 
 
 @pytest.fixture(autouse=True)
@@ -143,7 +144,7 @@ def test_a_host_cut_for_longer_than_rejoin_within_is_repaired_round(tmp_path):
     """on_lost = "reparent": host B (robot 3) cut for 2 s, rejoin_within 0.5 s. Robot 4 (host C)
     is re-parented to robot 2 (host A) within rejoin_within and the lead; robot 3, which lost
     the world for longer than it waits, exits; the chain 1-2-4-5 re-forms and the run exits 0."""
-    args = (*REALTIME, "--set", "scenario.duration=16.0", "--set", "robots.1.script=[[30.0, 0.0, 30.0]]",
+    args = (*FASTER, "--set", "scenario.duration=20.0", "--set", "robots.1.script=[[30.0, 0.0, 30.0]]",
             "--set", "supervision.on_lost='reparent'", "--set", "supervision.rejoin_within=0.5")
     with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *args) as fleet:
         fleet.wait_started()
@@ -157,7 +158,7 @@ def test_a_host_cut_for_longer_than_rejoin_within_is_repaired_round(tmp_path):
     summary = fleet.summary
     (row,) = summary["changes"]
     assert row["kind"] == "repair" and row["robots"] == {"4": {"leader": "2", "setpoint": [-20.0, 0.0]}}, row
-    assert row["step"] - summary["lost_robots"]["3"] <= 5 + 15 + 3, (row, summary["lost_robots"])  # rejoin_within, the lead, a margin
+    assert row["step"] - summary["lost_robots"]["3"] <= 10 + 30 + 3, (row, summary["lost_robots"])  # rejoin_within, the lead, a margin
     assert summary["robots"]["4"]["leader"] == "2" and "3" not in summary["rejoined_robots"]
     for rid in ("2", "4", "5"):
         error = summary["robots"][rid]["final_error"]
@@ -190,9 +191,9 @@ def test_a_recorder_cut_off_for_a_while_names_the_steps_its_recording_lacks(tmp_
 def test_every_process_on_a_host_killed_at_once_loses_its_robots_and_they_are_reported_as_not_rejoining(tmp_path):
     # 25 s: the run ends 5 s after the root's first turn, on its straight (mid-turn a follower of
     # the slot-tracking law sits 1.7 off its slot, docs/paper.md)
-    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *REALTIME, "--set", "scenario.duration=25.0") as fleet:
+    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *FASTER, "--set", "scenario.duration=25.0") as fleet:
         fleet.wait_started()
-        time.sleep(4.0)
+        time.sleep(2.0)
         killed_ns = time.time_ns()
         killed = fleet.net.kill_all("B")
         rc = fleet.finish()
