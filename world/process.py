@@ -123,6 +123,7 @@ class World:
         self._effective = self._announced = 0
         self.repairs: dict[str, int] = {}  # lost robot -> index of the change that repaired round it (-1: none could be)
         self._gone: dict[str, int] = {}  # robot -> monotonic ns its last token vanished, while it stays gone
+        self.stopped: set[str] = set()  # robots held still: their root is lost (on_lost = "reparent")
 
     # ------------------------------------------------------------ bus
     def _publishers(self):
@@ -225,7 +226,7 @@ class World:
             return
         self._cmds[cmd.k][robot] = (np.array(cmd.u), received_ns, cmd.stamp_ns)
         self._last_cmd_ns[robot] = received_ns
-        if self.plant.forwards and cmd.k == current and self._applied == current:
+        if self.plant.forwards and cmd.k == current and self._applied == current and robot not in self.stopped:
             self.plant.command(self._index[robot], self._cmds[cmd.k][robot][0], received_ns)
             if robot in self.silent:
                 self.silent.discard(robot)
@@ -349,14 +350,17 @@ class World:
     def _accept(self, change: Change) -> Scenario:
         """Add a change to the run's list (the caller holds the lock or is the only thread);
         raises ScenarioError if it cannot be made on the scenario the changes before it leave."""
-        if len(self.changes) >= MAX_CHANGES:
-            raise ScenarioError("change", f"the run has had {MAX_CHANGES} changes, the most it can")
         if self.changes and change.at < self.changes[-1].at:
             raise ScenarioError("at", f"step {change.at} is before change {len(self.changes)}'s step {self.changes[-1].at}")
         after = apply(self._after[-1] if self._after else self.initial, change)
+        self._append(change, after)
+        return after
+
+    def _append(self, change: Change, after: Scenario) -> None:
+        if len(self.changes) >= MAX_CHANGES:
+            raise ScenarioError("change", f"the run has had {MAX_CHANGES} changes, the most it can")
         self.changes.append(change)
         self._after.append(after)
-        return after
 
     def _take_effect(self, k: int) -> None:
         """Announce the changes accepted since the last step, and switch to those whose step is k
@@ -389,15 +393,25 @@ class World:
             if kind not in (None, "reshape", "route"):
                 raise ScenarioError("kind", f"must be \"reshape\" or \"route\", got {kind!r}")
             with self._changes_lock:
-                now = self.k
-                at = request.get("at")
-                if at is None:
-                    at = max(now + self.lead, self.changes[-1].at if self.changes else 0)
-                if type(at) is not int:
-                    raise ScenarioError("at", f"must be a step (an integer), got {at!r}")
-                change = read_change({"robots": request.get("robots")}, at=at, kind=kind, origin="operator")
-                check_step(change, self.scenario, now, self.lead)
-                self._accept(change)
+                now, known = self.k, len(self.changes)
+                base = self._after[-1] if self._after else self.initial
+                last = self.changes[-1].at if self.changes else 0
+            at = request.get("at")
+            if at is None:
+                at = max(now + self.lead, last)
+            if type(at) is not int:
+                raise ScenarioError("at", f"must be a step (an integer), got {at!r}")
+            change = read_change({"robots": request.get("robots")}, at=at, kind=kind, origin="operator")
+            check_step(change, self.scenario, now, self.lead)
+            if change.at < last:
+                raise ScenarioError("at", f"step {change.at} is before change {known}'s step {last}")
+            after = apply(base, change)  # (outside the lock: parsing a new set point takes ~0.5 s, and the poses go on)
+            with self._changes_lock:
+                if len(self.changes) != known:
+                    raise ScenarioError("change", "another change was accepted meanwhile: ask again")
+                if self.k > now and change.at < self.k + self.lead:
+                    raise ScenarioError("at", f"step {change.at} is too soon: the run is at step {self.k} now")
+                self._append(change, after)
                 number = len(self.changes)
         except ScenarioError as error:
             self.log.warning("operator change refused: %s", error)
@@ -408,19 +422,26 @@ class World:
 
     def _supervise(self, k: int) -> None:
         """on_lost = "reparent" (real time): repair round a robot gone for rejoin_within, and let
-        it back into its slot when it returns."""
+        it back into its slot when it returns; stop the formation of a root that is gone (at once:
+        its body stops where it is, and its followers would drive into it) until it is back."""
         if self.scenario.supervision.on_lost != "reparent" or self.mode != "realtime":
             return
         now, within = time.monotonic_ns(), self.scenario.supervision.rejoin_within
         for rid, gone_ns in list(self._gone.items()):
-            if rid in self.repairs or now - gone_ns < within * 1e9:
+            root = self.leaders[rid] is None
+            if rid in self.repairs or (now - gone_ns < within * 1e9 and not root):  # a root's formation stops at once
                 continue
             change = repair(self._after[-1] if self._after else self.initial, rid, k + self.lead,
                             alive={r for r in self.ids if self.alive(r)})
             if change is None:
                 self.repairs[rid] = -1
-                self.event(k, f"robot {rid} lost for {within:g} s: nothing to repair "
-                              f"({'a root: its followers hold its last plans' if self.leaders[rid] is None else 'it leads no robot'})")
+                if self.leaders[rid] is None:  # a root: its formation has nowhere to go, and is stopped
+                    formation = [r.id for r in self.scenario.robots if self.scenario.root_of(r.id) == rid]
+                    self.stopped |= set(formation)
+                    self.event(k, f"robot {rid}, a root, lost: its formation ({', '.join(formation)}) "
+                                  "is stopped, held still until it is back")
+                else:
+                    self.event(k, f"robot {rid} lost for {within:g} s: nothing to repair (it leads no robot)")
                 continue
             self._try_accept(k, change, rid)
         for rid, index in list(self.repairs.items()):
@@ -432,6 +453,9 @@ class World:
                     self._try_accept(k, back, None)
             elif index < 0 and self.alive(rid):
                 del self.repairs[rid]
+                if self.stopped and self.leaders[rid] is None:
+                    self.stopped -= {r.id for r in self.scenario.robots if self.scenario.root_of(r.id) == rid}
+                    self.event(k, f"robot {rid}, a root, is back: its formation goes on")
 
     def _try_accept(self, k: int, change: Change, lost: str | None) -> None:
         try:
@@ -514,7 +538,9 @@ class World:
         hold_ns = None if self.plant.hold_s is None else self.plant.hold_s * 1e9
         now = time.time_ns()
         for n, rid in enumerate(self.ids):
-            if rid in got:
+            if rid in self.stopped:
+                inputs[n] = 0.0  # its formation's root is lost: stopped where it is
+            elif rid in got:
                 inputs[n] = got[rid][0]
             elif not self.alive(rid) or not fresh[n]:
                 inputs[n] = 0.0  # a lost robot is held still until an instance of it is back

@@ -14,8 +14,9 @@ place, its leader and set point, and is a spare no more; the lost robot's follow
 with their own set points, so the formation is whole again. A lost spare needs no repair.
 
 A lost root is not repaired: the followers have no route of their own, and driving the root's
-script from another robot's pose would take the formation where nobody asked. Its followers hold
-its last plans (degraded mode, as with "hold") and the world says so; an operator can reshape.
+script from another robot's pose would take the formation where nobody asked. The world stops its
+formation instead (world/process.py: every robot of it held still, an event) until the root is
+back.
 
 A robot that comes back rejoins at its old slot: the robots the repair moved get back the
 leaders and set points they had before it, unless a later change has moved them since (then

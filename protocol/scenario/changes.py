@@ -22,9 +22,9 @@ run are sized by it: a robot without an MPC of its own transmits its followers' 
 
 Who applies it: the in-process runner at its step, and in a fleet every process, as the world
 announces it in the poses (world/process.py): a run given the same changes at the same steps is
-the same run either way. The robots named in a change, and those whose leader is one of them
-or that lead one of them, start their controllers anew at the change's step (the dual-mode
-logic restarts from the MPC); the others keep theirs.
+the same run either way. The robots named in a change, and for a reshape those whose leader is
+one of them, start their controllers anew at the change's step (the dual-mode logic restarts
+from the MPC); the others keep theirs (`restarted`).
 """
 
 from __future__ import annotations
@@ -117,13 +117,15 @@ def apply(scenario: Scenario, change: Change) -> Scenario:
 
 
 def restarted(before: Scenario, after: Scenario, change: Change) -> tuple[str, ...]:
-    """The robots whose controllers start anew at the change: those named in it, and the
-    followers whose leader is named in it or changed (their leader's plan means something else)."""
+    """The robots whose controllers start anew at the change: those named in it, and, for a
+    reshape, the followers whose leader is named in it (it moves to a new slot: their errors jump).
+    A route changes only where the root goes, so its followers keep theirs."""
     named = set(change.robots)
+    moved = named if change.kind != "route" else set()
     out = []
     for robot in after.robots:
         old = before.robot(robot.id)
-        if robot.id in named or robot.leader != old.leader or robot.setpoint != old.setpoint or robot.leader in named:
+        if robot.id in named or robot.leader != old.leader or robot.setpoint != old.setpoint or robot.leader in moved:
             out.append(robot.id)
     return tuple(out)
 

@@ -9,6 +9,7 @@ import math
 import subprocess
 
 import msgpack
+import numpy as np
 
 from launch.analysis.runner import run_in_process
 from launch.analysis.summary import build_summary
@@ -64,6 +65,8 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
     for name, text in bad.items():
         (tmp_path / name).write_text(text)
     wedge = _wedge_file(tmp_path)
+    route = tmp_path / "route.toml"
+    route.write_text("[robots.1]\nscript = [[30.0, 0.05, 2.0], [30.0, 0.0, 60.0]]\n")
     run_dir = tmp_path / "run"
 
     def ctl(*args):
@@ -74,6 +77,9 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
         at = fleet.step + 40  # ahead of the lead (15 steps here) with room for a slow machine
         accepted = ctl("reshape", wedge, "--at", at)
         assert accepted.returncode == 0 and f"takes effect at step {at}" in accepted.stdout, accepted.stderr
+        routed = ctl("route", route, "--at", at + 40)  # the root, once the wedge is formed: a gentle turn, then straight on
+        assert routed.returncode == 0 and f"change 2 accepted: takes effect at step {at + 40}" in routed.stdout, routed.stderr
+        assert ctl("route", wedge).returncode == 2  # a reshape's fields are not a route
         for name in bad:
             refused = ctl("reshape", tmp_path / name)
             assert refused.returncode == 2 and len(refused.stderr.strip().splitlines()) == 1, (name, refused.stderr)
@@ -94,24 +100,32 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
     summary = fleet.summary
-    (row,) = summary["changes"]  # the refused ones changed nothing
+    row, routed = summary["changes"]  # the refused ones changed nothing
     assert row["step"] == at and row["origin"] == "operator" and row["robots"] == WEDGE
     assert row["steps_to_x_f"] is not None, row
+    assert routed["kind"] == "route" and routed["step"] == at + 40 and routed["restarted"] == ["1"], routed
+    root = np.load(run_dir / "trace.npz")["inputs"][:, 0]
+    assert (root[at + 40:at + 50] == [30.0, 0.05]).all() and (root[at + 50:] == [30.0, 0.0]).all()  # the new script, from its step
     assert summary["late_commands"] == {rid: 0 for rid in "12345"}, summary["late_commands"]
     _in_chain_criteria(summary, "2345")
 
 
-def test_a_lost_robot_is_repaired_round(tmp_path):
+def test_a_lost_robot_is_repaired_round_and_a_lost_root_stops_its_formation(tmp_path):
     """Robot 3 killed: robot 4 takes its slot behind robot 2 within rejoin_within and the
-    announcement's lead, the chain 1-2-4-5 re-forms, the run exits 0 and reports the repair."""
-    args = (*FASTER, "--set", "scenario.duration=24.0", *STRAIGHT, "--set", "supervision.on_lost='reparent'",
+    announcement's lead, and the chain 1-2-4-5 re-forms. Then the root killed: nobody can take
+    its route, so its formation is stopped at once, held still in formation. The run exits 0 and
+    reports both."""
+    args = (*FASTER, "--set", "scenario.duration=30.0", *STRAIGHT, "--set", "supervision.on_lost='reparent'",
             "--set", "supervision.rejoin_within=0.5")
     with FleetUnderTest(tmp_path, "paper-c-chain5", *args) as fleet:
         fleet.wait_step(30)
         fleet.kill("agent-3")
+        fleet.wait_step(125)  # the chain re-formed (within the chain criteria from about step 110 here)
+        fleet.kill("agent-1")
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
     assert "robot 3 was lost: the formation was repaired round it (change 1)" in err, err[-2000:]
+    assert "robot 1 was lost: nothing was repaired" in err, err[-2000:]
     summary = fleet.summary
     lost_at = summary["lost_robots"]["3"]
     (row,) = summary["changes"]
@@ -120,8 +134,14 @@ def test_a_lost_robot_is_repaired_round(tmp_path):
     within = lead_steps(scenario, "realtime", 3.0) + math.ceil(0.5 * 3.0 / scenario.dt) + 3  # the lead, rejoin_within, a margin
     assert row["step"] - lost_at <= within, (row["step"], lost_at, within)
     assert summary["robots"]["4"]["leader"] == "2" and summary["robots"]["5"]["leader"] == "4"
-    assert row["steps_to_x_f"] is not None, row
-    _in_chain_criteria(summary, "245")
+    assert row["steps_to_x_f"] is not None and row["step"] + row["steps_to_x_f"] < summary["lost_robots"]["1"], row
+    inputs = np.load(tmp_path / "trace.npz")["inputs"]
+    stopped = summary["lost_robots"]["1"] + 2  # at once: the world's next step
+    assert (inputs[stopped:] == 0.0).all(), inputs[stopped:, :, 0]  # every robot of the formation held still
+    assert (inputs[stopped - 6:stopped - 3][:, [1, 3, 4], 0] > 0.0).all()  # (and not before: 2, 4, 5 drove on; 3 was lost)
+    events = read_events(tmp_path / "run.rrd")
+    assert any("robot 1, a root, lost: its formation (1, 2, 3, 4, 5) is stopped" in e for e in events), events
+    _in_chain_criteria(summary, "245")  # stopped in formation
 
 
 def test_a_lost_robot_that_comes_back_rejoins_at_its_slot(tmp_path):
