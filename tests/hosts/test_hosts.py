@@ -140,15 +140,31 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
     assert any(e.startswith("robot 3 back (instance B-") for e in events), events
 
 
-def test_a_host_cut_for_longer_than_rejoin_within_is_repaired_round(tmp_path):
-    """on_lost = "reparent": host B (robot 3) cut for 2 s, rejoin_within 0.5 s. Robot 4 (host C)
-    is re-parented to robot 2 (host A) within rejoin_within and the lead; robot 3, which lost
-    the world for longer than it waits, exits; the chain 1-2-4-5 re-forms and the run exits 0."""
+def test_a_host_cut_for_longer_than_rejoin_within_is_repaired_round_by_a_world_on_another_host(tmp_path):
+    """on_lost = "reparent", the world on host C: first an operator's route from host A (its
+    query crosses to the world's host and is answered), then host B (robot 3) cut for 2 s with
+    rejoin_within 0.5 s. Robot 4 (host C) is re-parented to robot 2 (host A) within rejoin_within
+    and the lead; robot 3, which lost the world for longer than it waits, exits; the chain
+    1-2-4-5 re-forms and the run exits 0."""
+    route = tmp_path / "route.toml"
+    route.write_text("[robots.1]\nscript = [[30.0, 0.0, 30.0]]\n")  # straight on, as before: only the path of the query is new
     args = (*FASTER, "--set", "scenario.duration=20.0", "--set", "robots.1.script=[[30.0, 0.0, 30.0]]",
             "--set", "supervision.on_lost='reparent'", "--set", "supervision.rejoin_within=0.5")
-    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *args) as fleet:
-        fleet.wait_started()
-        time.sleep(4.0)
+    with HostedFleet(tmp_path, CHAIN, {"B": "3", "C": "world,4,5"}, *args) as fleet:
+        fleet.run_info()
+
+        def ctl(*what) -> subprocess.CompletedProcess:
+            process = fleet.net.popen("A", [*FLEET, "ctl", str(fleet.run_dir), *map(str, what)], stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True, cwd=ROOT)
+            out, err = process.communicate(timeout=60)
+            return subprocess.CompletedProcess(process.args, process.returncode, out, err)
+
+        deadline = time.monotonic() + 90
+        while ctl("status").returncode != 0:  # the world's poses are out: the run is under way
+            assert time.monotonic() < deadline and fleet.launcher.poll() is None, "the run did not start"
+        routed = ctl("route", route)
+        assert routed.returncode == 0 and "change 1 accepted" in routed.stdout, routed.stderr
+        time.sleep(2.0)
         fleet.net.cut("B")
         time.sleep(2.0)
         fleet.net.restore("B")
@@ -156,7 +172,8 @@ def test_a_host_cut_for_longer_than_rejoin_within_is_repaired_round(tmp_path):
     fleet.assert_clean()
     assert rc == 0, fleet.err[-3000:]
     summary = fleet.summary
-    (row,) = summary["changes"]
+    operator, row = summary["changes"]
+    assert operator["kind"] == "route" and operator["origin"] == "operator", operator
     assert row["kind"] == "repair" and row["robots"] == {"4": {"leader": "2", "setpoint": [-20.0, 0.0]}}, row
     assert row["step"] - summary["lost_robots"]["3"] <= 10 + 30 + 3, (row, summary["lost_robots"])  # rejoin_within, the lead, a margin
     assert summary["robots"]["4"]["leader"] == "2" and "3" not in summary["rejoined_robots"]
