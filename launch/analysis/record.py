@@ -11,20 +11,24 @@ from agents.geometry import formation_errors
 from launch.analysis.runner import RunRecord, run_in_process
 from protocol.messages import Decision
 from protocol.scenario import Scenario
+from protocol.scenario.changes import apply
 from world.recording.writer import Recording
 
 
 def record_in_process(scenario: Scenario, path: str, *, progress=None) -> RunRecord:
     """Run the scenario in process, writing every step to the recording at `path`."""
     recording = Recording(scenario, path, recording_id=f"{scenario.name}-in-process-{secrets.token_hex(3)}")
-    robots = scenario.robots
-    index = {r.id: n for n, r in enumerate(robots)}
+    index = {r.id: n for n, r in enumerate(scenario.robots)}
     holder: list[RunRecord] = []  # the record being filled (run_in_process's started)
+    current = [scenario]  # the scenario in effect (the run's changes, as they take effect)
 
     def inspect(k, controllers, decisions) -> None:
+        for change in holder[0].changes[len(current) - 1:]:
+            current.append(apply(current[-1], change))
+            recording.adopt(current[-1])
         poses = holder[0].poses[k]
         messages = []
-        for n, (robot, d) in enumerate(zip(robots, decisions)):
+        for n, (robot, d) in enumerate(zip(current[-1].robots, decisions)):
             errors = None
             if robot.leader is not None:
                 errors = formation_errors(poses[index[robot.leader]], poses[n], robot.setpoint.cartesian, robot.setpoint.polar)
@@ -36,7 +40,7 @@ def record_in_process(scenario: Scenario, path: str, *, progress=None) -> RunRec
 
     try:
         record = run_in_process(scenario, progress=progress, inspect=inspect, started=holder.append)
-        recording.add(scenario.steps, time.time_ns(), record.poses[-1], [None] * len(robots), {})
+        recording.add(scenario.steps, time.time_ns(), record.poses[-1], [None] * len(scenario.robots), {})
         recording.event("done")
     finally:
         recording.close()

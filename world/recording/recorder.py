@@ -23,7 +23,8 @@ from protocol.bus import APPEARED, Inbox, Rejections, Tap, decode_observed
 from protocol.keys import RECORDER, Keys
 from protocol.lifecycle import StopFlag, instance_id, settle_memory
 from protocol.messages import RecordReport, encode, now_ns
-from protocol.scenario import Scenario
+from protocol.scenario import Scenario, ScenarioError
+from protocol.scenario.changes import apply
 from world.recording.writer import Recording
 
 
@@ -54,6 +55,9 @@ class Recorder:
         self.with_poses = 0  # steps logged with the world's poses
         self.missing: list[list[int]] = []  # runs [first, last] of steps of which no poses came
         self.finished: str | None = None
+        self.changes: list = []  # the run's changes and the scenario after each (protocol/scenario/changes.py)
+        self._after: list[Scenario] = []
+        self._effective = 0  # how many are in effect in what is logged
         self.rows = {"poses": len(self.ids), **{rid: scenario.plan_length(rid) for rid in self.ids}}
         self.recording: Recording | None = None
         self._said_last = True  # the last run of missing steps has its event
@@ -82,6 +86,13 @@ class Recorder:
             if message.k - 1 > self.logged and message.cmd_latency_ms:
                 self.steps.setdefault(message.k - 1, Step()).latency_ms = message.cmd_latency_ms
             self.newest = max(self.newest, message.k)
+            for change in message.changes[len(self.changes):]:  # the run's changes, as the poses carry them
+                try:
+                    self._after.append(apply(self._after[-1] if self._after else self.scenario, change))
+                except ScenarioError as error:
+                    self.log.error("change %d cannot be made here: %s", len(self.changes) + 1, error)
+                    self._after.append(self._after[-1] if self._after else self.scenario)
+                self.changes.append(change)
             if message.k > self.logged:
                 step = self.steps.setdefault(message.k, Step())
                 step.poses, step.stamp_ns = message.poses, message.stamp_ns
@@ -103,6 +114,9 @@ class Recorder:
                 self.next_part_at = (k // self.part_steps + 1) * self.part_steps
                 self.log.info("recording part %d from step %d: %s", len(self.recording.parts), k, self.recording.next_part(k))
             self._passed_over(self.logged + 1, k - 1)
+            while self._effective < len(self.changes) and self.changes[self._effective].at <= k:
+                self.recording.adopt(self._after[self._effective])  # leaders, slots and set points from step k on
+                self._effective += 1
             if step.poses is not None:
                 if not self._said_last:
                     self._say_missing()

@@ -113,9 +113,7 @@ class Recording:
         self.root = self.index[scenario.graph.roots[0]]
         self.is_root = np.array([r.leader is None for r in robots])
         self.followers = np.flatnonzero(~self.is_root)
-        self.leaders = np.array([self.index[robots[n].leader] for n in self.followers], dtype=int)
-        self.slot = np.array([robots[n].setpoint.cartesian for n in self.followers], dtype=np.float64).reshape(-1, 2)
-        self.setpoints = np.array([(robots[n].setpoint.l, robots[n].setpoint.eta) for n in self.followers]).reshape(-1, 2)
+        self.adopt(scenario)
         limited = [r.limits for r in robots if r.limits is not None]
         self.limits = None if not limited else (
             (min(b.v_min for b in limited), max(b.v_max for b in limited)), (min(b.w_min for b in limited), max(b.w_max for b in limited)))
@@ -139,6 +137,14 @@ class Recording:
         self._log_static()
         self._rows: list[dict] = []
         self._flushed_at = time.monotonic()
+
+    def adopt(self, scenario: Scenario) -> None:
+        """Each follower's leader, slot and set point from the scenario in effect (a change:
+        protocol/scenario/changes.py; a change keeps the roots roots and the followers followers)."""
+        robots = scenario.robots
+        self.leaders = np.array([self.index[robots[n].leader] for n in self.followers], dtype=int)
+        self.slot = np.array([robots[n].setpoint.cartesian for n in self.followers], dtype=np.float64).reshape(-1, 2)
+        self.setpoints = np.array([(robots[n].setpoint.l, robots[n].setpoint.eta) for n in self.followers]).reshape(-1, 2)
 
     def _log_static(self) -> None:
         followers = [self.ids[n] for n in self.followers]
