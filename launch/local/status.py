@@ -4,7 +4,7 @@ observer (observer.json5, subscribe-only: it can change nothing).
 For WINDOW seconds it takes the newest decision of every robot, the newest poses and the robots'
 liveliness tokens, and prints a line per robot: its leader, whether its process is alive, its
 mode, its avoidance state, its position and heading error (from its own decision), and the step
-its last decision was for. Exit 0 with the table; 1 if the run cannot be reached (it has
+its last decision was for ("spare" after it for a spare); the run's changes above it. Exit 0 with the table; 1 if the run cannot be reached (it has
 ended); 2 if RUN_DIR is not a run directory.
 """
 
@@ -87,7 +87,7 @@ def status(run_dir: Path, *, window: float = WINDOW, out=sys.stdout) -> int:
         errors = getattr(d, "errors", None) or {}
         position = math.hypot(errors["dx"], errors["dy"]) if "dx" in errors else None
         print(f"{robot.id:>8} {robot.leader or '-':>8} {'yes' if robot.id in alive else 'NO':>5} {d.mode if d else '-':>9} "
-              f"{d.avoid if d else '-':>7} {_number(position):>8} {_number(errors.get('dtheta')):>8} {d.k if d else '-':>6}", file=out)
+              f"{d.avoid if d else '-':>7} {_number(position):>8} {_number(errors.get('dtheta')):>8} {d.k if d else '-':>6}{'  spare' if robot.spare else ''}", file=out)
     return 0
 
 
