@@ -20,6 +20,7 @@ import numpy as np
 from agents.geometry import formation_errors
 from launch.analysis.smoothness import jump_steps
 from protocol.scenario import ScenarioError, load
+from protocol.scenario.changes import in_effect
 from world.recording.palette import robot_colours
 
 INSTANTS = 5  # outlines drawn at this many evenly spaced steps
@@ -72,17 +73,13 @@ def write_figures(run_dir: Path, out: Path | None = None) -> list[Path]:
 
 def _epochs(run_dir: Path, scenario) -> list:
     """(first step, scenario in effect) over the run: the run's changes, from its summary (none without one)."""
-    from protocol.scenario.changes import Change, apply
+    from protocol.scenario.changes import Change, epochs
 
     try:
         rows = json.loads((run_dir / "summary.json").read_text()).get("changes") or []
     except (OSError, ValueError):
         rows = []
-    epochs = [(0, scenario)]
-    for row in rows:
-        change = Change(at=row["step"], robots=row["robots"], kind=row["kind"], origin=row["origin"], note=row["note"])
-        epochs.append((change.at, apply(epochs[-1][1], change)))
-    return epochs
+    return epochs(scenario, [Change(at=r["step"], robots=r["robots"], kind=r["kind"], origin=r["origin"], note=r["note"]) for r in rows])
 
 
 def _two_panels(plt, scenario, ylabels, title):
@@ -121,7 +118,7 @@ def _errors(plt, *, scenario, ids, poses, inputs, t, colours, epochs):
     for n, rid in enumerate(ids):
         errors = []
         for k in range(len(t)):
-            robot = next(s for start, s in reversed(epochs) if start <= k).robot(rid)
+            robot = in_effect(epochs, k).robot(rid)
             errors.append({"dx": np.nan, "dy": np.nan, "dtheta": np.nan} if robot.leader is None else
                           formation_errors(poses[k, ids.index(robot.leader)], poses[k, n], robot.setpoint.cartesian, robot.setpoint.polar))
         if all(np.isnan(e["dx"]) for e in errors):

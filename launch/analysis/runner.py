@@ -23,7 +23,7 @@ from agents.factory import build_controller
 from agents.plans import initial_plan
 from agents.types import Decision, Observation
 from protocol.scenario import Scenario
-from protocol.scenario.changes import Change, apply, restarted
+from protocol.scenario.changes import Change, apply, epochs, restarted
 from world.model import step_poses
 
 
@@ -45,10 +45,7 @@ class RunRecord:
 
     def scenarios(self, initial: Scenario) -> list[tuple[int, Scenario]]:
         """(first step, scenario in effect) for the run's start and after each change."""
-        out = [(0, initial)]
-        for change in self.changes:
-            out.append((change.at, apply(out[-1][1], change)))
-        return out
+        return epochs(initial, self.changes)
 
     @property
     def steps(self) -> int:

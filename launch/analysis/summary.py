@@ -27,7 +27,7 @@ from agents.mpc import stage_cost
 from launch.analysis.runner import RunRecord
 from launch.analysis.smoothness import formation_string_gain, input_measures, string_gains
 from protocol.scenario import Scenario
-from protocol.scenario.changes import restarted
+from protocol.scenario.changes import in_effect, restarted
 
 LYAPUNOV_RTOL = 1e-9
 PLAN_TOL = 1e-9  # a leader's input or plan entry this close to the predicted one counts as kept
@@ -75,11 +75,6 @@ class LemmaStep:
     @property
     def tol(self) -> float:
         return LYAPUNOV_RTOL * (1.0 + abs(self.j_k))
-
-
-def in_effect(epochs: list[tuple[int, Scenario]], k: int) -> Scenario:
-    """The scenario in effect at step k, of RunRecord.scenarios' list."""
-    return next(s for start, s in reversed(epochs) if start <= k)
 
 
 def lemma_steps(scenario: Scenario, record: RunRecord, robot_id: str, epochs=None) -> list[LemmaStep] | None:

@@ -72,11 +72,9 @@ def status(run_dir: Path, *, window: float = WINDOW, out=sys.stdout) -> int:
     if poses_k[0] < 0 and not newest:
         print(f"fleet ctl: nothing heard from run {info['run']} in {window:g} s: it has ended or not begun", file=sys.stderr)
         return 1
-    from protocol.scenario.changes import apply
+    from protocol.scenario.changes import epochs
 
-    for change in changes:
-        if change.at <= poses_k[0]:
-            scenario = apply(scenario, change)
+    scenario = epochs(scenario, [c for c in changes if c.at <= poses_k[0]])[-1][1]
     for n, change in enumerate(changes):
         print(f"change {n + 1}{' (to come)' if change.at > poses_k[0] else ''}: {change.describe()}", file=out)
     print(f"run {info['run']} ({scenario.name}, {info.get('mode')}): step {poses_k[0]} of {scenario.steps}, "

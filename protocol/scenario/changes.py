@@ -116,6 +116,19 @@ def apply(scenario: Scenario, change: Change) -> Scenario:
     return dataclasses.replace(changed, robots=robots, changes=scenario.changes)
 
 
+def epochs(scenario: Scenario, changes) -> list[tuple[int, Scenario]]:
+    """(first step, scenario in effect) for the start and after each of `changes` (in order)."""
+    out = [(0, scenario)]
+    for change in changes:
+        out.append((change.at, apply(out[-1][1], change)))
+    return out
+
+
+def in_effect(epochs_: list[tuple[int, Scenario]], k: int) -> Scenario:
+    """The scenario in effect at step k, of an `epochs` list."""
+    return next(s for start, s in reversed(epochs_) if start <= k)
+
+
 def restarted(before: Scenario, after: Scenario, change: Change) -> tuple[str, ...]:
     """The robots whose controllers start anew at the change: those named in it, and, for a
     reshape, the followers whose leader is named in it (it moves to a new slot: their errors jump).

@@ -5,6 +5,7 @@ whether the hang leaves the GIL free (a Python thread exits it with 128 + signum
 
 from __future__ import annotations
 
+import platform
 import signal
 import subprocess
 import sys
@@ -111,13 +112,16 @@ except Stop:
 """
 
 
+TGKILL = {"x86_64": 234, "aarch64": 131, "riscv64": 131, "armv7l": 268}  # tgkill's syscall number per machine (no libc wrapper)
+
+
 def tgkill(pid: int, tid: int, sig: int) -> None:
     """Send `sig` to one thread of `pid`: what the kernel does with a signal sent to the process
     when it picks that thread (any thread that does not block the signal may be picked)."""
     import ctypes
     import os
 
-    if ctypes.CDLL(None, use_errno=True).syscall(234, pid, tid, sig) != 0:  # x86-64's tgkill
+    if ctypes.CDLL(None, use_errno=True).syscall(TGKILL[platform.machine()], pid, tid, sig) != 0:
         raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
 
 
@@ -126,8 +130,8 @@ def test_a_stop_signal_taken_by_another_thread_still_stops_a_main_thread_in_a_lo
     # the end of the sleep (3600 s), the hang at close seen once of a router over hosts.
     import platform
 
-    if platform.machine() != "x86_64":
-        pytest.skip("tgkill's syscall number here is x86-64's")
+    if platform.machine() not in TGKILL:
+        pytest.skip(f"tgkill's syscall number is known here for {', '.join(TGKILL)}, not {platform.machine()}")
     child = subprocess.Popen([sys.executable, "-c", SLEEPER], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         main_tid, other_tid = map(int, child.stdout.readline().split())
@@ -148,8 +152,8 @@ def test_a_router_stops_whichever_of_its_threads_the_signal_reaches():
     from launch.local.supervisor import free_port
     from protocol.lifecycle import STOP_EXIT_CODES
 
-    if platform.machine() != "x86_64":
-        pytest.skip("tgkill's syscall number here is x86-64's")
+    if platform.machine() not in TGKILL:
+        pytest.skip(f"tgkill's syscall number is known here for {', '.join(TGKILL)}, not {platform.machine()}")
     router = subprocess.Popen([sys.executable, "-m", "launch.cli", "router", "--listen", f"tcp/127.0.0.1:{free_port()}"],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
