@@ -254,6 +254,9 @@ class World:
             if role == "robot" and not live and ident in self.ids and self.k < self.scenario.steps:
                 self.lost[ident], self.lost_ns[ident] = self.k, received_ns
                 self._gone[ident] = time.monotonic_ns()
+                if self.leaders[ident] is None and self.mode == "realtime" and self.scenario.supervision.on_lost == "reparent":
+                    # a root: its body is held still from this step on (_wait_realtime), and so, in the same step, its formation
+                    self.stopped |= {r.id for r in self.scenario.robots if self.scenario.root_of(r.id) == ident}
                 self.log.error("robot %s lost at step %d: its liveliness token vanished", ident, self.k)
 
     def alive(self, rid: str) -> bool:
