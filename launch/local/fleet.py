@@ -157,6 +157,12 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
     """Start the router, then (over the launcher's own session) the hosts' runs, the recorder, the
     agents and the world; watch the run to its end. (outcome, the signal that stopped it or None)."""
     scenario, run_dir = launch.scenario, launch.run_dir
+    # The pieces that need nothing of the router's start before it, on the other core: the spawner
+    # (it imports and builds the controllers, ~0.5 s here), and a recorder on this host that has no
+    # live view to wait for (it imports rerun, ~1.3 s in all, the last piece the world waits for).
+    # A client that starts before its router waits for it (protocol/bus.py).
+    supervisor.start_spawner(launch.scenario_path, launch.overrides)
+    recorder = _start_recorder(launch, supervisor) if scenario.host_of("recorder") is None and not launch.live else None
     router = supervisor.start("router", ["router", "--listen", launch.endpoint, *(["--listen", launch.listen] if launch.listen else []),
                                          *(["--config", str(launch.router_config)] if launch.router_config else []),
                                          *(["--ignore-stop"] if "router" in scenario.faults.ignore_stop else [])])
@@ -167,7 +173,6 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
         if not wait_for_port(live_view.port_of(launch.live), 20.0):
             raise RuntimeError(f"the live view's server did not open {launch.live} (see {server.log_path})")
     _write_run_info(launch)
-    supervisor.start_spawner(launch.scenario_path, launch.overrides)  # it imports and builds while the recorder starts
     credentials = read_credentials(launch.security.credentials["launcher"]) if launch.security else None
     outcome, stopped = "incomplete", None
     with client_session(launch.endpoint, credentials, launch.client_tls) as session:
@@ -176,9 +181,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
                 launcher_token = session.liveliness().declare_token(HostKeys.launcher(instance_id()))  # noqa: F841 (held)
                 for host, pieces in launch.placement.items():
                     hosts[host] = supervisor.hosts[host] = _open_host(host, launch, session, log, pieces=pieces)
-            args, host = launch.piece("recorder", ["record", "--out", launch.here("recorder", str(launch.record), "{run}/run.rrd"),
-                                                   *(["--live", launch.live] if launch.live else [])], "recorder")
-            recorder = supervisor.start("recorder", args, host=host)
+            if recorder is None:
+                recorder = _start_recorder(launch, supervisor)
             if launch.ros2_sim:  # the robots first: the world waits for their odometry
                 supervisor.start("ros2-sim", ["ros2-sim", launch.scenario_path, *(a for o in launch.overrides for a in ("--set", o))],
                                  fork=True)
@@ -201,7 +205,7 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
                 supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder", "spawner", "ros2-sim")],
                                 timeout=10.0)
                 supervisor.wait([recorder], timeout=30.0)
-                bus.pump(0.2)
+                bus.pump_until(lambda: bus.record_report is not None, 0.2)  # its report, put as it closed its file
         except Stop as stop:
             stopped = _stopping(stop)
         finally:
@@ -211,6 +215,12 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
             for remote_host in hosts.values():
                 remote_host.close()
     return outcome, stopped
+
+
+def _start_recorder(launch: Launch, supervisor: Supervisor):
+    args, host = launch.piece("recorder", ["record", "--out", launch.here("recorder", str(launch.record), "{run}/run.rrd"),
+                                           *(["--live", launch.live] if launch.live else [])], "recorder")
+    return supervisor.start("recorder", args, host=host)
 
 
 def _write_run_info(launch: Launch) -> None:

@@ -57,6 +57,13 @@ class BusRecord:
         for key, payload, _ in self.tap.drain():
             self._handle(key, payload)
 
+    def pump_until(self, done, wait: float) -> None:
+        """Take what arrives, in short turns, until done() or `wait` seconds have passed."""
+        deadline = time.monotonic() + wait
+        self.pump(0.0)
+        while not done() and time.monotonic() < deadline:
+            self.pump(0.02)
+
     def _handle(self, key, payload) -> None:
         observed = decode_observed(self.keys, self.ids, key, payload, self.rows, self.rejections)
         if observed is None:

@@ -1,8 +1,10 @@
 """The fleet drives ROS 2 robots through the bridge (world/ros2/): real rclpy nodes on both sides
 (`fleet ros2-sim`'s simulated robots, and an observer node of the test's own), real time.
 
-Two runs: the shipped turtlebot-chain5 whole (convergence, rates, zero at the end, access
-control), and a short one with faults (an agent that hangs, an agent killed, bad odometry)."""
+Two runs: turtlebot-chain5 with its root driving straight for 25 s (convergence from the
+scenario's starts, rates, zero at the end, access control; the whole route's convergence is the
+controller's, tested in process in tests/unit/test_ros2_gate.py), and a short one with faults (an
+agent that hangs, an agent killed, bad odometry)."""
 
 from __future__ import annotations
 
@@ -40,9 +42,12 @@ def _wait_status(observer: Observer, k: int, fleet: FleetUnderTest, timeout: flo
         time.sleep(0.02)
 
 
+STRAIGHT = ("--set", "robots.1.script=[[0.12, 0.0, 25.0]]", "--set", "scenario.duration=25.0")  # in process: 0.0009 m off at the end
+
+
 def test_the_chain_converges_through_the_bridge_with_every_topic_at_its_rate(tmp_path, observer):
-    scenario = load(scenario_path("turtlebot-chain5"))
-    with FleetUnderTest(tmp_path, "turtlebot-chain5", "--ros2-sim") as fleet:
+    scenario = load(scenario_path("turtlebot-chain5"), [a for a in STRAIGHT if a != "--set"])
+    with FleetUnderTest(tmp_path, "turtlebot-chain5", "--ros2-sim", *STRAIGHT) as fleet:
         _wait_status(observer, 100, fleet)
         start = time.monotonic()
         time.sleep(5.0)

@@ -1,4 +1,5 @@
-"""The ROS 2 plant's pure parts: the gate on odometry, the frames, and the [plant] section."""
+"""The ROS 2 plant's pure parts: the gate on odometry, the frames, the [plant] section, and
+turtlebot-chain5's controllers over its whole route (in process: no ROS 2 needed)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import pytest
 
 from protocol.scenario import ScenarioError, load
-from tests.support import scenario_path
+from tests.support import reference_run, scenario_path
 from world.ros2.odometry import Frames, OdomGate, quaternion, yaw
 
 
@@ -84,3 +85,17 @@ def test_plant_section_is_checked_field_by_field():
         assert error.value.field == field, (override, str(error.value))
     with pytest.raises(ScenarioError, match="plant.frame: only a ROS 2 plant"):
         load(scenario_path("paper-c-chain5"), ['plant.frame="odom"'])
+
+
+def test_turtlebot_chain5_meets_the_chain_criteria_over_its_whole_route_in_process():
+    """The shipped route (two turns, then 40 s straight) with the controllers alone: paper-c's chain
+    criteria scaled from its 20-unit slots to 0.5 m. Through the bridge, in real time against the
+    simulated robots, tests/ros2 drives a straight route (its figures are the bridge's)."""
+    _, _, summary = reference_run("turtlebot-chain5")
+    assert summary["steps"] == 700
+    for rid in "2345":
+        robot = summary["robots"][rid]
+        err = robot["final_error"]
+        assert abs(err["dx"]) <= 0.0125 and abs(err["dy"]) <= 0.0125 and abs(err["dtheta"]) <= 0.05, (rid, err)
+        assert robot["first_terminal_step"] is not None and robot["input_bound_violations"] == 0, rid
+        assert robot["input_rate_violations"] == 0 and robot["mode_steps"].get("fallback", 0) == 0, rid
