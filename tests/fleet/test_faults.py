@@ -130,7 +130,7 @@ def test_a_killed_follower_is_noticed_and_the_run_goes_on(tmp_path):
 
 def test_a_stalled_robot_is_caught_by_the_deadline_and_its_stale_messages_rejected(tmp_path):
     stall = "faults.stall=[['2', 40, 2.0]]"
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=10.0", "--set", stall) as fleet:
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *FASTER, "--set", "scenario.duration=10.0", "--set", stall) as fleet:
         rc, err = fleet.finish()
     assert rc == 0, err[-2000:]
     summary = fleet.summary
@@ -166,7 +166,7 @@ def test_a_restarted_agent_rejoins_and_its_follower_returns_to_normal(tmp_path):
 def test_losing_the_world_or_the_router_stops_every_agent(tmp_path, victim):
     # rejoin_within = 0: an agent gives up on the world at once (by default it waits 5 s for a cut
     # network to return, and the launcher stops it first: tests/hosts/test_hosts.py shows the rejoin)
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0",
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *FASTER, "--set", "scenario.duration=30.0",
                         "--set", "supervision.rejoin_within=0.0") as fleet:
         fleet.wait_step(30)
         killed_at = fleet.kill(victim)
@@ -185,9 +185,9 @@ def test_losing_the_world_or_the_router_stops_every_agent(tmp_path, victim):
 
 
 def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
-    # killed at step 140 (14 s): the recorder has sent at least one batch (every BATCH steps or
-    # FLUSH_S seconds) and holds the next
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=16.0") as fleet:
+    # killed at step 140 (7 s of the wall clock): the recorder has sent at least one batch (every
+    # BATCH steps or FLUSH_S seconds) and holds the next
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *FASTER, "--set", "scenario.duration=16.0") as fleet:
         fleet.wait_step(140)
         at_kill = fleet.step
         fleet.kill("recorder")
@@ -204,14 +204,14 @@ def test_a_killed_recorder_leaves_a_file_that_optimize_repairs(tmp_path):
     frame = read_recording(repaired, free_port())
     steps = len(frame["/map/robots:Arrows2D:origins"].dropna())
     # logged up to the kill, less the rows of the batch not yet sent (at most BATCH steps, or
-    # FLUSH_S seconds: the same 100 steps here) and what rerun had not flushed (~200 ms: 2 steps)
-    lost_at_most = min(BATCH, round(FLUSH_S / 0.1)) + 2
+    # FLUSH_S seconds: 200 steps of 50 ms here) and what rerun had not flushed (~200 ms: 4 steps)
+    lost_at_most = min(BATCH, round(FLUSH_S / 0.05)) + 4
     assert at_kill - lost_at_most <= steps <= at_kill + 2, (steps, at_kill)
 
 
 @pytest.mark.parametrize("target", ["launcher", "agent-3", "world", "recorder"])
 def test_sigterm_or_sigint_to_any_process_stops_everything_within_2_s(tmp_path, target):
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0") as fleet:
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *FASTER, "--set", "scenario.duration=30.0") as fleet:
         fleet.wait_step(20)
         sig = signal.SIGTERM if target in ("launcher", "world") else signal.SIGINT
         if target == "launcher":
@@ -225,7 +225,7 @@ def test_sigterm_or_sigint_to_any_process_stops_everything_within_2_s(tmp_path, 
 
 
 def test_a_child_that_ignores_sigterm_is_killed_after_the_grace_period(tmp_path):
-    with FleetUnderTest(tmp_path, "paper-c-chain5", *REALTIME, "--set", "scenario.duration=30.0",
+    with FleetUnderTest(tmp_path, "paper-c-chain5", *FASTER, "--set", "scenario.duration=30.0",
                         "--set", "faults.ignore_stop=['3']") as fleet:
         fleet.wait_step(20)
         fleet.launcher.send_signal(signal.SIGTERM)

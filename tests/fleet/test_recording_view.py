@@ -105,10 +105,16 @@ def colour_pixels(png: bytes, colours: np.ndarray, box=None, tolerance: int = 12
     if box is not None:
         x0, y0, x1, y1 = box
         image = image[y0:y1, x0:x1]
+    # only pixels of enough colour can count (a pixel within tolerance of a c has a chroma, max - min
+    # channel, of at least a chroma(c) - 2 tolerance): the same counts, computed on a few percent of the
+    # image (under the viewer's software rasterizer, the whole image took 2-5 s a check)
+    colours = colours.astype(float)
+    chroma = image.max(axis=2) - image.min(axis=2)
+    image = image[chroma >= 0.7 * (colours.max(axis=1) - colours.min(axis=1)).min() - 2 * tolerance - 1e-9]
     counts = []
-    for c in colours.astype(float):
+    for c in colours:
         scale = np.clip((image @ c) / (c @ c), 0.7, 1.05)
-        counts.append(int((np.abs(image - scale[..., None] * c).max(axis=2) <= tolerance).sum()))
+        counts.append(int((np.abs(image - scale[..., None] * c).max(axis=-1) <= tolerance).sum()))
     return counts
 
 

@@ -141,7 +141,8 @@ def test_a_second_robot_3_with_robot_3s_credentials_is_refused_and_sends_nothing
 
     from tests.support import FLEET, scenario_path
 
-    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--set", "scenario.duration=12.0") as fleet:
+    # 60 steps at twice the wall clock's rate (6 s): the second one's start and its 1-s claim wait fit in with room
+    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--rtf", "2", "--set", "scenario.duration=12.0") as fleet:
         fleet.wait_step(5)
         keys, endpoint = Keys(fleet.info["run"]), fleet.info["router"]
         steps: list[int] = []

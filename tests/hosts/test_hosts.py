@@ -111,9 +111,10 @@ def _lost_and_back(fleet: HostedFleet, at_ns: int) -> float:
 
 
 def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_returns(tmp_path):
-    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *REALTIME, "--set", "scenario.duration=25.0") as fleet:
+    # at twice the wall clock's rate: cut at 6 s of sim time for 2 s of the wall clock's (4 of sim time)
+    with HostedFleet(tmp_path, CHAIN, CHAIN_PLACEMENT, *FASTER, "--set", "scenario.duration=25.0") as fleet:
         fleet.wait_started()
-        time.sleep(6.0)
+        time.sleep(3.0)
         cut_ns = time.time_ns()
         fleet.net.cut("B")
         time.sleep(2.0)
@@ -124,7 +125,7 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
     assert rc == 0, fleet.err[-3000:]
     assert _lost_and_back(fleet, cut_ns) < 1.0
     assert "3" in summary["lost_robots"] and "3" in summary["rejoined_robots"], (summary["lost_robots"], summary["rejoined_robots"])
-    back_after = (summary["rejoined_robots"]["3"] - summary["lost_robots"]["3"]) * 0.1
+    back_after = (summary["rejoined_robots"]["3"] - summary["lost_robots"]["3"]) * 0.1 / 2  # s of the wall clock
     assert 1.5 < back_after < 5.0, back_after
     away = summary["hosts"]["B"]["unreachable_s"]
     assert len(away) == 1 and away[0][1] is not None and 1.0 < away[0][1] - away[0][0] < 5.0, away
