@@ -202,7 +202,8 @@ def _run(launch: Launch, supervisor: Supervisor, bus: BusRecord, watch: Watch, h
             settle_memory()
             outcome = watch.run(world)
             if outcome == "done":
-                supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder", "spawner", "ros2-sim")],
+                # the pieces that end with the run (the live view's server, like the router, is stopped after the recorder)
+                supervisor.wait([c for c in supervisor.children if c.name not in ("router", "recorder", "spawner", "ros2-sim", "live")],
                                 timeout=10.0)
                 supervisor.wait([recorder], timeout=30.0)
                 bus.pump_until(lambda: bus.record_report is not None, 0.2)  # its report, put as it closed its file

@@ -23,14 +23,14 @@ def parts_of(run_dir: Path, n: int) -> list[Path]:
 
 def test_a_run_in_parts_served_live_is_whole_in_its_files_and_to_a_client_attached_mid_run(tmp_path):
     run_dir, saved = tmp_path / "run", tmp_path / "client.rrd"
-    # 300 steps of dt 0.2 at 4x wall-clock rate (15 s), in parts of 75 steps (recording.part_minutes 0.25)
-    args = ("--mode", "realtime", "--rtf", "4", "--live", "--set", "recording.part_minutes=0.25")
+    # 150 steps of dt 0.2 at 4x wall-clock rate (7.5 s), in parts of 45 steps (recording.part_minutes 0.15)
+    args = ("--mode", "realtime", "--rtf", "4", "--live", "--set", "recording.part_minutes=0.15", "--set", "scenario.duration=30.0")
     client = None
     try:
         with FleetUnderTest(run_dir, "paper-c-chain5", *args) as fleet:
             url = fleet.info["live"]
             assert url.startswith("rerun+http://127.0.0.1:")
-            fleet.wait_step(100)  # in the second part
+            fleet.wait_step(60)  # in the second part
             attached = fleet.step
             client = subprocess.Popen(save_command(url, saved, free_port()), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             status = subprocess.run([*FLEET, "ctl", str(run_dir), "status"], capture_output=True, text=True, timeout=60)
@@ -58,7 +58,7 @@ def test_a_run_in_parts_served_live_is_whole_in_its_files_and_to_a_client_attach
     assert not summary["processes"]["live"]["failed"], summary["processes"]["live"]
     assert_recording_closed(run_dir)
     parts = parts_of(run_dir, 4)
-    assert sorted(run_dir.glob("*.rrd")) == sorted(parts)  # the final poses (step 300) stay in the last part
+    assert sorted(run_dir.glob("*.rrd")) == sorted(parts)  # the final poses (step 150) stay in the last part
     assert summary["recording"]["parts"] == 4 and "and 3 more parts" in out
     assert (run_dir / "run.rbl").exists()  # the blueprint, for a part opened alone
     seen = []
@@ -73,10 +73,10 @@ def test_a_run_in_parts_served_live_is_whole_in_its_files_and_to_a_client_attach
             else:
                 static.add(chunk.entity_path)
         assert {"/map/robots", "/errors/position", "/inputs/w_limits"} <= static, (path, static)  # names, colours, limits
-        assert steps == set(range(75 * n, 75 * (n + 1) if n < 3 else 301)), (path, min(steps), max(steps))
+        assert steps == set(range(45 * n, 45 * (n + 1) if n < 3 else 151)), (path, min(steps), max(steps))
         seen += steps
-    assert sorted(seen) == list(range(301))
-    assert "the recording goes on in run.part1.rrd from step 75" in read_events(parts[0])
+    assert sorted(seen) == list(range(151))
+    assert "the recording goes on in run.part1.rrd from step 45" in read_events(parts[0])
     # the live view: one stream over the parts, every step after the client attached, and (kept by
     # the server) the ones before
     received = []
@@ -84,8 +84,8 @@ def test_a_run_in_parts_served_live_is_whole_in_its_files_and_to_a_client_attach
         batch = chunk.to_record_batch()
         if chunk.entity_path == ENTITY and "sim_time" in batch.schema.names:  # (not the static names and colours)
             received += [round(t.total_seconds() / 0.2) for t in batch.column("sim_time").to_pylist()]
-    assert 75 < attached and set(range(attached + 1, 301)) <= set(received)
-    assert sorted(received) == list(range(301))
+    assert 45 < attached and set(range(attached + 1, 151)) <= set(received)
+    assert sorted(received) == list(range(151))
 
 
 def test_fleet_view_and_ctl_answer_for_no_run_a_run_not_served_live_and_one_ended(tmp_path):
