@@ -46,7 +46,9 @@ def test_with_avoidance_lockstep_over_zenoh_is_bit_identical_to_in_process(name,
 
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_with_avoidance_in_real_time_no_pair_comes_closer(name, tmp_path):
-    result = run_fleet(tmp_path, name, "--mode", "realtime", "--rtf", "2")
+    # wedge7-scattered's encounters are those of forming up (in process: avoidance acts up to step 10, 2 s): its first 15 s
+    short = ("--set", "scenario.duration=15.0") if name == "wedge7-scattered" else ()
+    result = run_fleet(tmp_path, name, "--mode", "realtime", "--rtf", "2", *short)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = summary_of(tmp_path)
     assert summary["complete"] and summary["outcome"] == "done"

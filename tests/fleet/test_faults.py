@@ -255,8 +255,8 @@ def test_a_router_that_hangs_at_close_after_a_good_run_is_a_warning_not_a_failur
 
 
 def test_ten_percent_of_plans_dropped_in_real_time_still_converges(tmp_path):
-    # the whole scenario (it ends on a long straight), at three times wall-clock speed
-    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--rtf", "3",
+    # the whole scenario (it ends on a long straight), at four times wall-clock speed (50 ms a step)
+    with FleetUnderTest(tmp_path, "paper-c-chain5", "--mode", "realtime", "--rtf", "4",
                         "--set", "faults.links.plan={drop=0.1}", "--set", "faults.seed=7") as fleet:
         rc, err = fleet.finish(timeout=180)
     assert rc == 0, err[-2000:]

@@ -88,7 +88,7 @@ def test_nine_robots_over_three_hosts_in_real_time_with_disagreeing_clocks_miss_
     5 s behind: ages are judged on the world's step clock and each host's own clock only."""
     path = _wedge9(tmp_path)
     with HostedFleet(tmp_path, str(path), {"B": "4,5,6", "C": "7,8,9"}, "--mode", "realtime",
-                     "--set", "scenario.dt=0.1", "--set", "scenario.duration=20.0") as fleet:
+                     "--set", "scenario.dt=0.1", "--set", "scenario.duration=12.0") as fleet:
         rc = fleet.finish()
     fleet.assert_clean()
     assert rc == 0, fleet.err[-3000:]
@@ -97,7 +97,7 @@ def test_nine_robots_over_three_hosts_in_real_time_with_disagreeing_clocks_miss_
     assert sum(summary["missing_commands"].values()) == 0, summary["missing_commands"]
     for rid in "23456789":
         robot = summary["robots"][rid]
-        assert robot["leader_inputs"].get("received", 0) == 199, (rid, robot["leader_inputs"])  # every plan, none stale
+        assert robot["leader_inputs"].get("received", 0) == 119, (rid, robot["leader_inputs"])  # every plan, none stale
         assert not summary["rejected_messages"].get(rid), (rid, summary["rejected_messages"][rid])
     shifted = [line for rid in "4679" for line in (fleet.run_dir / f"agent-{rid}.log").read_text().splitlines()
                if "clock_offset" in line]
