@@ -32,10 +32,11 @@ from world.recording.writer import BATCH, FLUSH_S
 
 
 def test_bad_input_on_every_key_reaches_no_controller(tmp_path):
-    # 1200 steps (~8 s in lockstep here): the whole flood lands mid-run, with a margin for a
-    # slow machine; the reference is computed first, so it does not compete with the fleet
-    overrides = ["--set", "scenario.duration=240.0"]
-    scenario, _, reference = reference_run("paper-c-chain5", ("scenario.duration=240.0",))
+    # 800 steps (~9 s in lockstep here, under the flood; the flood takes ~2 s of it): the whole
+    # flood lands mid-run, with a margin for a slow machine; the reference is computed first, so
+    # it does not compete with the fleet
+    overrides = ["--set", "scenario.duration=160.0"]
+    scenario, _, reference = reference_run("paper-c-chain5", ("scenario.duration=160.0",))
     ids = [r.id for r in scenario.robots]
     launcher = start_fleet(tmp_path, "paper-c-chain5", *overrides)
     sent: dict[str, int] = {}
