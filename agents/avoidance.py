@@ -42,6 +42,7 @@ class AvoidParams:
     margin: float = 1.0  # added to the sum of the safety radii
     accept_short_range: bool = False  # run even where `range` is shorter than needed_range says (the risk taken knowingly)
     prioritised: bool = False  # avoid only the robots ranked before it and those that do not avoid (Scenario.ignored_by)
+    first_plans: str = "scripts"  # how the others are predicted at k = 0: "scripts", "estimated" or "zeros" (agents/first_plans.py)
 
 
 @dataclass(frozen=True)

@@ -66,6 +66,7 @@ import zenoh
 
 from agents.avoidance import Neighbour, in_range
 from agents.factory import build_controller
+from agents.first_plans import predicted
 from agents.geometry import formation_errors
 from agents.plans import initial_plan
 from agents.types import Observation
@@ -482,7 +483,7 @@ class Agent:
                 continue  # it gives way to this robot ([safety] prioritised)
             plans = self.leader_plans if n == self.leader else self.plans.get(n)
             if k == 0:
-                plan = self.scenario.first_plan(n) if n in self.gives_way else initial_plan(self.plan_lengths[n])
+                plan = predicted(self.scenario, self.avoid, n) if n in self.gives_way else initial_plan(self.plan_lengths[n])
             else:
                 plan = initial_plan(self.plan_lengths[n]) if plans is None else plans.get(k)
             if plan is None:

@@ -20,6 +20,7 @@ import numpy as np
 
 from agents.avoidance import Neighbour, in_range
 from agents.factory import build_controller
+from agents.first_plans import predicted
 from agents.plans import initial_plan
 from agents.types import Decision, Observation
 from protocol.scenario import Scenario
@@ -83,7 +84,7 @@ def neighbours(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: di
     if avoid is None:
         return ()
     ahead, ignored = set(scenario.gives_way_to(robot_id)), scenario.ignored_by(robot_id)
-    return tuple(Neighbour(n, poses[n], (plans[n] if k > 0 else scenario.first_plan(n)) if n in ahead else standing(scenario, n),
+    return tuple(Neighbour(n, poses[n], (plans[n] if k > 0 else predicted(scenario, avoid, n)) if n in ahead else standing(scenario, n),
                            scenario.robot(n).safety_radius)
                  for n in in_range(poses[robot_id], poses, avoid.range, exclude=robot_id) if n not in ignored)
 

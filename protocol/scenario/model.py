@@ -7,15 +7,12 @@ import functools
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from agents.avoidance import AvoidParams
 from agents.formation import FormationGraph, SetPoint
 from agents.mpc import MPCParams
-from agents.plans import initial_plan
 from agents.robust import RobustParams
 from agents.sbc import SBCParams
-from agents.script import ScriptController, Segment
+from agents.script import Segment
 from agents.tracking import TrackingParams
 from agents.types import InputBounds
 from agents.waypoints import Route
@@ -245,17 +242,6 @@ class Scenario:
         it avoids is the one that robot drives (prioritised planning), and the earlier-ranked
         one still does not run into a robot in its way."""
         return self._ranked[: self._ranked.index(robot_id)]
-
-    def first_plan(self, robot_id: str) -> np.ndarray:
-        """u_hat(.; 0) of robot_id as the robots that avoid it predict it at k = 0: a scripted
-        robot's script (known to every process from the scenario: its first steps are not
-        blind), else the Algorithm's zeros (standing). The formation's own leader plans at k = 0
-        stay the Algorithm's zeros (the paper's experiments)."""
-        robot, length = self.robot(robot_id), self.plan_length(robot_id)
-        if robot.controller != "script":
-            return initial_plan(length)
-        script = ScriptController(robot.script, dt=self.dt, horizon=length)
-        return np.array([script.input_at(m) for m in range(length)])
 
     def ignored_by(self, robot_id: str) -> frozenset[str]:
         """The robots robot_id does not avoid at all: with [safety] prioritised = true, the robots

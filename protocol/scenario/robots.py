@@ -44,7 +44,8 @@ MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "inva
 ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 SBC_KEYS = ("k1", "k2", "d")
 TRACKING_KEYS = ("k", "d", "leader_v", "leader_w")
-SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised")
+SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised", "first_plans")
+FIRST_PLANS = ("scripts", "estimated", "zeros")  # agents/first_plans.py
 SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "tracking": TRACKING_KEYS, "safety": SAFETY_KEYS}
 ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
                "limits", "mpc", "robust", "sbc", "tracking", "safety", "spare")
@@ -306,7 +307,10 @@ def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | Non
         flags[key], flag_name = lookup(safety, names, key, field, False)
         if not isinstance(flags[key], bool):
             raise ScenarioError(flag_name, f"must be true or false, got {describe(flags[key])}")
-    return AvoidParams(range=reach, margin=margin, penalty=penalty, **flags)
+    first_plans, first_name = lookup(safety, names, "first_plans", field, "scripts")
+    if first_plans not in FIRST_PLANS:
+        raise ScenarioError(first_name, f"must be one of {', '.join(map(repr, FIRST_PLANS))}, got {describe(first_plans)}")
+    return AvoidParams(range=reach, margin=margin, penalty=penalty, first_plans=first_plans, **flags)
 
 
 def _route(table: dict, where: str, limits: InputBounds | None) -> Route:

@@ -71,13 +71,16 @@ def test_the_crossing_distributed_in_lockstep_reports_the_same_unsafe_pairs_and_
 
 
 def test_a_head_on_encounter_keeps_every_pair_apart_in_lockstep_bit_identical_to_in_process(tmp_path):
-    """crossing-formations turned head-on (fleet encounters' geometry, 2 apart across the course):
-    no pair under the safety distance, and the same run over Zenoh as in one process."""
+    """crossing-formations turned head-on (fleet encounters' geometry, 2 apart across the course),
+    with the first plans estimated from the scenario ([safety] first_plans = "estimated": the agents
+    predict the waypoint roots and the followers at step 0 as the in-process run does): no pair under
+    the safety distance, and the same run over Zenoh as in one process."""
     from launch.analysis.encounters import encounter
     from protocol.scenario import dumps, load_raw, parse
     from tests.support import run_summarised
 
     tables = encounter(load_raw(scenario_path("crossing-formations")), angle=180.0, offset=2.0)
+    tables["defaults"]["safety"]["first_plans"] = "estimated"
     path = tmp_path / "head-on.toml"
     path.write_text(dumps(tables))
     _, _, reference = run_summarised(parse(tables))

@@ -129,3 +129,39 @@ def test_an_encounter_at_90_degrees_is_the_shipped_crossing():
     turned = encounter(raw, angle=90.0)
     for before, after in zip(raw["robots"], turned["robots"]):
         assert after["pose"] == pytest.approx(before["pose"], abs=1e-9), before["id"]
+
+
+def _first_plans(name: str, value: str, *extra: str):
+    from agents.first_plans import predicted
+
+    scenario = load(scenario_path(name), [f'defaults.safety.first_plans="{value}"', *extra])
+    avoid = next(r.avoid for r in scenario.robots if r.avoid is not None)
+    return scenario, {r.id: predicted(scenario, avoid, r.id) for r in scenario.robots}
+
+
+def test_first_plans_predict_scripts_routes_and_slots_from_the_scenario_and_the_default_stays_the_scripts():
+    """[safety] first_plans: at step 0 a scripted root by its script (every setting but "zeros"); with
+    "estimated" a waypoint root driving its route at its speed and a follower on its slot behind a
+    root on a straight keeping its slot (the root's speed, no turn); by default, anything but a
+    script standing (the Algorithm's zeros)."""
+    on_slot = "robots.2.pose=[-20.0, 15.0, 0.0]"  # wedge7-scattered's robot 2 on its slot [-20, 15] behind the root at (0, 0)
+    scenario, estimated = _first_plans("wedge7-scattered", "estimated", on_slot)
+    script = np.array([[s.v, s.w] for s in scenario.robot("1").script])[0]
+    assert np.allclose(estimated["1"], script) and len(estimated["1"]) == scenario.plan_length("1")
+    assert np.allclose(estimated["2"], [script[0], 0.0], atol=1e-9), estimated["2"]  # on its slot: its leader's motion
+    assert np.abs(estimated["4"]).max() > 0 and (np.abs(estimated["4"]) <= [50.0, 1.0]).all()  # moving, within U
+    _, default = _first_plans("wedge7-scattered", "scripts", on_slot)
+    assert np.allclose(default["1"], script) and all(not default[r].any() for r in "234567")
+    _, zeros = _first_plans("wedge7-scattered", "zeros")
+    assert not any(plan.any() for plan in zeros.values())
+    scenario, crossing = _first_plans("crossing-formations", "estimated")
+    root = scenario.robot("a1")  # a waypoint root starting on its route's first leg, heading along it
+    assert np.allclose(crossing["a1"], [root.route.speed, 0.0], atol=1e-9), crossing["a1"]
+
+
+def test_first_plans_of_another_kind_are_refused_naming_the_field():
+    from protocol.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError) as error:
+        load(scenario_path("crossing-formations"), ['defaults.safety.first_plans="guess"'])
+    assert error.value.field == "defaults.safety.first_plans" and "'scripts', 'estimated', 'zeros'" in str(error.value)
