@@ -3,7 +3,6 @@ and a check after each run that none of them is left."""
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import subprocess
@@ -17,6 +16,7 @@ from launch.local.supervisor import free_port
 from tests.criteria import CRITERIA
 from tests.fleet.support import (
     FLEET,
+    assert_no_late_commands,
     assert_none_left,
     assert_recording_closed,
     child_pids,
@@ -100,12 +100,7 @@ def test_realtime_chain_at_dt_0_1_runs_at_wall_clock_rate(realtime_run):
 
 
 def test_realtime_chain_at_dt_0_1_has_no_late_commands(realtime_run):
-    late = realtime_run["late_commands"]
-    if any(late.values()):  # say where the time went (world/process.py: timing), for the next engineer
-        timing = json.loads((Path(realtime_run["run_dir"]) / "timing.json").read_text())
-        worst = max(range(len(timing["lag_ms"])), key=lambda k: timing["lag_ms"][k] or 0.0)
-        detail = {key: timing[key][max(0, worst - 1):worst + 2] for key in ("lag_ms", "slack_ms", "world_cpu_ms", "world_wait_ms", "steal_ms")}
-        raise AssertionError(f"late commands {late}; around step {worst}: {detail}")
+    assert_no_late_commands(realtime_run, Path(realtime_run["run_dir"]), period_ms=100.0)
 
 
 def ctrl_c_realtime_chain(run_dir, ready, poll: float) -> tuple[int, str]:

@@ -18,7 +18,7 @@ from nav_msgs.msg import Odometry
 
 from protocol.keys import Keys
 from protocol.scenario import load
-from tests.fleet.support import FleetUnderTest, read_events, session_as
+from tests.fleet.support import FleetUnderTest, assert_no_late_commands, read_events, session_as
 from tests.ros2.support import Observer, fleet_topics
 from tests.support import scenario_path
 from world.ros2.odometry import quaternion
@@ -76,7 +76,7 @@ def test_the_chain_converges_through_the_bridge_with_every_topic_at_its_rate(tmp
     assert {m.ns for m in markers} == {"robots", "ids", "safety", "slots", "slot_links"}
     assert all(m.header.frame_id == "odom" for m in markers)
     assert summary["complete"] and summary["outcome"] == "done"
-    assert sum(summary["late_commands"].values()) == 0 and sum(summary["missing_commands"].values()) == 0
+    assert_no_late_commands(summary, tmp_path, period_ms=100.0)  # 10 Hz
     assert summary["plant"]["events"] == {}
     for rid in ROBOTS[1:]:  # the chain criteria of paper-c (tests/criteria.py), scaled from its 20-unit slots to 0.5 m
         robot = summary["robots"][rid]
