@@ -90,6 +90,7 @@ class World:
         self._cmds: dict[int, dict[str, tuple[np.ndarray, int, int]]] = {}  # step -> robot -> (u, receive ns, stamp ns)
         self._applied = 0  # steps integrated: 0 .. _applied - 1
         self._overdue: dict[str, set[int]] = {rid: set() for rid in self.ids}  # recent steps integrated without their cmd
+        self.overdue_steps: list[int] = []  # every step integrated without a live robot's cmd (late or missing), for timing.json
         self.instances: dict[tuple[str, str], set[str]] = {}  # (role, id) -> live instance ids
         self.lost: dict[str, int] = {}  # robot -> step at which its last token vanished
         self.lost_ns: dict[str, int] = {}
@@ -487,6 +488,7 @@ class World:
                        ms at a time; docs/performance.md, Soak)
         phase_cpu_ms   the main thread's CPU in each phase of step k (PHASES): measuring the plant,
                        publishing the poses, waiting for and reading the commands, applying them
+        overdue_steps  real time: the steps integrated without some live robot's command (it came late or never)
         ready_ns, start_ns: monotonic times every participant was up and step 0 went out."""
         period_ns = int(self.scenario.dt / self.rtf * 1e9)
         n = int((self.trace[:, 0] > 0).sum())  # steps run
@@ -504,6 +506,7 @@ class World:
             "lag_ms": [round((a - (d - period_ns)) / 1e6, 3) if realtime and d else None for a, d in zip(wall, deadline)],
             "world_cpu_ms": deltas(cpu, 1e6), "world_wait_ms": deltas(wait, 1e6), "steal_ms": deltas(self.steal[:n], 1.0),
             "phase_cpu_ms": {phase: np.round(self.phase_cpu[:n, i] / 1e6, 3).tolist() for i, phase in enumerate(PHASES)},
+            "overdue_steps": list(self.overdue_steps),
             "gc": {"collections": self.gc.counts, "slow": [{"ns": t, "generation": g, "ms": ms} for t, g, ms in self.gc.slow]},
             "lost": {rid: {"step": k, "noticed_ns": self.lost_ns[rid]} for rid, k in self.lost.items()},
             "plant": self.plant.report(),
@@ -550,6 +553,8 @@ class World:
             else:
                 self.missing[rid] += 1  # becomes `late` if it still arrives
                 self._overdue[rid].add(k)
+                if not self.overdue_steps or self.overdue_steps[-1] != k:
+                    self.overdue_steps.append(k)
                 self._overdue[rid].discard(k - 100)  # a command 10 s late is gone: the set stays small
                 if hold_ns is not None and now - self._last_cmd_ns[rid] > hold_ns:
                     inputs[n] = 0.0  # the plant's command time-out: zero, never a stale command

@@ -43,15 +43,14 @@ def assert_no_late_commands(summary: dict, run_dir: Path, *, period_ms: float) -
     before: then nothing inside the machine could have been on time; these shared machines' hosts
     take 50-150 ms of every 100-ms step of a ROS 2 run at times), and at most 2% of the steps so
     excused. Otherwise say where the time went around the worst step (world/process.py's timing:
-    the world's CPU, its waits, the steal). Step 0 waits for every robot and has no deadline."""
+    the world's CPU, its waits, the steal)."""
     late, missing = summary["late_commands"], summary["missing_commands"]
     if not any(late.values()) and not any(missing.values()):
         return
     timing = json.loads((Path(run_dir) / "timing.json").read_text())
-    slack, steal = timing["slack_ms"], timing["steal_ms"]
-    late_steps = [k for k in range(1, len(slack) - 1) if slack[k] is None or slack[k] < 0]
-    stolen = [k for k in late_steps if max(steal[k] or 0.0, steal[k - 1] or 0.0) >= period_ms]
-    if stolen != late_steps or len(stolen) > 0.02 * len(slack):
+    late_steps, steal = timing["overdue_steps"], timing["steal_ms"]
+    stolen = [k for k in late_steps if max(steal[k] or 0.0, steal[k - 1] or 0.0 if k else 0.0) >= period_ms]
+    if stolen != late_steps or len(stolen) > 0.02 * len(steal):
         worst = max(range(len(timing["lag_ms"])), key=lambda k: timing["lag_ms"][k] or 0.0)
         detail = {key: timing[key][max(0, worst - 1):worst + 2] for key in ("lag_ms", "slack_ms", "world_cpu_ms", "world_wait_ms", "steal_ms")}
         raise AssertionError(f"late commands {late}, missing {missing}; late in steps {late_steps}, of them with at least "

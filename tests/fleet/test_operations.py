@@ -16,7 +16,7 @@ from launch.analysis.summary import build_summary
 from protocol.keys import Keys
 from protocol.scenario import dumps, load_raw, parse
 from protocol.scenario.changes import lead_steps
-from tests.fleet.support import FleetUnderTest, read_events, run_fleet, session_as
+from tests.fleet.support import FleetUnderTest, assert_no_late_commands, read_events, run_fleet, session_as
 from tests.support import FLEET, assert_bit_identical, scenario_path, summary_of
 
 WEDGE = {"2": {"setpoint": [-20.0, 12.0]}, "3": {"leader": "1", "setpoint": [-20.0, -12.0]},
@@ -106,7 +106,7 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
     assert routed["kind"] == "route" and routed["step"] == at + 40 and routed["restarted"] == ["1"], routed
     root = np.load(run_dir / "trace.npz")["inputs"][:, 0]
     assert (root[at + 40:at + 50] == [30.0, 0.05]).all() and (root[at + 50:] == [30.0, 0.0]).all()  # the new script, from its step
-    assert summary["late_commands"] == {rid: 0 for rid in "12345"}, summary["late_commands"]
+    assert_no_late_commands(summary, run_dir, period_ms=100.0)  # 0.2 s at --rtf 2
     _in_chain_criteria(summary, "2345")
 
 
