@@ -37,24 +37,24 @@ def assert_none_left(run_dir: Path, timeout: float = 5.0) -> None:
     assert not left, f"processes left behind: {left}"
 
 
-def assert_no_late_commands(summary: dict, run_dir: Path, *, period_ms: float) -> None:
-    """No command late or missing but in a step where the machine's host took at least a step's
-    worth of CPU from it (timing.json's steal, summed over the CPUs, in that step or the one
-    before: then nothing inside the machine could have been on time; these shared machines' hosts
-    take 50-150 ms of every 100-ms step of a ROS 2 run at times), and at most 2% of the steps so
-    excused. Otherwise say where the time went around the worst step (world/process.py's timing:
-    the world's CPU, its waits, the steal)."""
+def assert_no_late_commands(summary: dict, run_dir: Path, *, stolen_ms: float | None = None) -> None:
+    """No command late or missing; with `stolen_ms`, none but in a step where the machine's host
+    took at least that much CPU from it (timing.json's steal, summed over the CPUs, in that step or
+    the one before: then nothing inside the machine could have been on time; these shared
+    machines' hosts took 50-150 ms of every 100-ms step of a ROS 2 run at times), and at most 2% of
+    the steps so excused. Otherwise say where the time went around the worst step
+    (world/process.py's timing: the world's CPU, its waits, the steal)."""
     late, missing = summary["late_commands"], summary["missing_commands"]
     if not any(late.values()) and not any(missing.values()):
         return
     timing = json.loads((Path(run_dir) / "timing.json").read_text())
     late_steps, steal = timing["overdue_steps"], timing["steal_ms"]
-    stolen = [k for k in late_steps if max(steal[k] or 0.0, steal[k - 1] or 0.0 if k else 0.0) >= period_ms]
-    if stolen != late_steps or len(stolen) > 0.02 * len(steal):
+    stolen = [] if stolen_ms is None else [k for k in late_steps if max(steal[k] or 0.0, steal[k - 1] or 0.0 if k else 0.0) >= stolen_ms]
+    if not late_steps or stolen != late_steps or len(stolen) > 0.02 * len(steal):
         worst = max(range(len(timing["lag_ms"])), key=lambda k: timing["lag_ms"][k] or 0.0)
         detail = {key: timing[key][max(0, worst - 1):worst + 2] for key in ("lag_ms", "slack_ms", "world_cpu_ms", "world_wait_ms", "steal_ms")}
         raise AssertionError(f"late commands {late}, missing {missing}; late in steps {late_steps}, of them with at least "
-                             f"{period_ms} ms stolen {stolen}; around step {worst}: {detail}")
+                             f"{stolen_ms} ms stolen {stolen}; around step {worst}: {detail}")
 
 
 def fleet_run_command(run_dir: Path, name: str, *args: str) -> list[str]:

@@ -100,7 +100,7 @@ def test_realtime_chain_at_dt_0_1_runs_at_wall_clock_rate(realtime_run):
 
 
 def test_realtime_chain_at_dt_0_1_has_no_late_commands(realtime_run):
-    assert_no_late_commands(realtime_run, Path(realtime_run["run_dir"]), period_ms=100.0)
+    assert_no_late_commands(realtime_run, Path(realtime_run["run_dir"]))
 
 
 def ctrl_c_realtime_chain(run_dir, ready, poll: float) -> tuple[int, str]:

@@ -106,7 +106,7 @@ def test_an_operator_reshapes_a_running_fleet_and_every_bad_change_is_refused(tm
     assert routed["kind"] == "route" and routed["step"] == at + 40 and routed["restarted"] == ["1"], routed
     root = np.load(run_dir / "trace.npz")["inputs"][:, 0]
     assert (root[at + 40:at + 50] == [30.0, 0.05]).all() and (root[at + 50:] == [30.0, 0.0]).all()  # the new script, from its step
-    assert_no_late_commands(summary, run_dir, period_ms=100.0)  # 0.2 s at --rtf 2
+    assert_no_late_commands(summary, run_dir)
     _in_chain_criteria(summary, "2345")
 
 

@@ -128,8 +128,6 @@ def tgkill(pid: int, tid: int, sig: int) -> None:
 def test_a_stop_signal_taken_by_another_thread_still_stops_a_main_thread_in_a_long_wait():
     # Python runs handlers in the main thread only: without the relay the signal would wait for
     # the end of the sleep (3600 s), the hang at close seen once of a router over hosts.
-    import platform
-
     if platform.machine() not in TGKILL:
         pytest.skip(f"tgkill's syscall number is known here for {', '.join(TGKILL)}, not {platform.machine()}")
     child = subprocess.Popen([sys.executable, "-c", SLEEPER], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -147,7 +145,6 @@ def test_a_stop_signal_taken_by_another_thread_still_stops_a_main_thread_in_a_lo
 
 def test_a_router_stops_whichever_of_its_threads_the_signal_reaches():
     import os
-    import platform
 
     from launch.local.supervisor import free_port
     from protocol.lifecycle import STOP_EXIT_CODES

@@ -76,7 +76,7 @@ def test_the_chain_converges_through_the_bridge_with_every_topic_at_its_rate(tmp
     assert {m.ns for m in markers} == {"robots", "ids", "safety", "slots", "slot_links"}
     assert all(m.header.frame_id == "odom" for m in markers)
     assert summary["complete"] and summary["outcome"] == "done"
-    assert_no_late_commands(summary, tmp_path, period_ms=100.0)  # 10 Hz
+    assert_no_late_commands(summary, tmp_path, stolen_ms=100.0)  # a step's worth at 10 Hz
     assert summary["plant"]["events"] == {}
     for rid in ROBOTS[1:]:  # the chain criteria of paper-c (tests/criteria.py), scaled from its 20-unit slots to 0.5 m
         robot = summary["robots"][rid]
