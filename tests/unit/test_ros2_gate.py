@@ -52,16 +52,6 @@ def test_bad_odometry_is_rejected_by_reason_and_changes_nothing(bad, reason):
     assert _offer(gate, t=100.2, x=0.02) is None  # good odometry after it still passes
 
 
-def test_a_robots_motion_is_judged_by_its_stamps_when_its_odometry_comes_late_and_close_together():
-    """A stall of the whole machine: measured 0.25 s apart (stamps), received 0.02 s apart. 0.05 m at
-    0.2 m/s is its real motion, not a jump; the same again measured 0.02 s later is one."""
-    gate = _gate(slack=0.02)
-    assert _offer(gate, t=100.0, stamp=50.0) is None
-    assert _offer(gate, t=100.02, stamp=50.25, x=0.05) is None  # 2 x 0.22 x 0.25 + 0.02 = 0.13 m possible (by receipts 0.029)
-    assert _offer(gate, t=100.04, stamp=50.27, x=0.10) == "odom_jump"  # 0.05 m in 0.02 s, where 0.029 is possible
-    assert gate.pose[0] == pytest.approx(0.05)
-
-
 def test_a_zero_quaternion_is_not_an_orientation():
     gate = _gate()
     assert gate.offer(frame_id="odom", stamp=1.0, x=0.0, y=0.0, orientation=(0.0, 0.0, 0.0, 0.0), received=1.0,

@@ -9,10 +9,7 @@ An odometry message reaches the fleet only if it is
   fresh:     it did not wait in transit: its (receipt - stamp) exceeds the smallest seen by at most
              odom_timeout (the two clocks' offset cancels: only a change of it counts) (else "odom_stale")
   possible:  it moved at most jump x (top speed, top |w|) x the time since the last accepted one,
-             plus jump_slack (length) and ANGLE_SLACK (heading)                  (else "odom_jump");
-             that time is the longer of the two between their receipts and between their stamps
-             (when measured): a stall of the whole machine delivers odometry late and close
-             together, and receipts alone then make a robot's real motion look like a jump
+             plus jump_slack (length) and ANGLE_SLACK (heading)                  (else "odom_jump")
 A robot's latest accepted odometry older than odom_timeout at a step is stale too: the world
 then sends no Pose of it and commands it zero (world/process.py).
 """
@@ -95,8 +92,6 @@ class OdomGate:
         pose = self.frames.to_fleet(x, y, heading)
         if self.pose is not None:
             elapsed = received - self.received
-            if stamp > 0.0 and self.stamp is not None:
-                elapsed = max(elapsed, stamp - self.stamp)
             reach = self.jump * self.top_speed * elapsed + self.slack
             turn = self.jump * self.top_turn * elapsed + ANGLE_SLACK
             if math.hypot(pose[0] - self.pose[0], pose[1] - self.pose[1]) > reach or abs(wrap(pose[2] - self.pose[2])) > turn:
