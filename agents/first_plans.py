@@ -72,7 +72,7 @@ def _predict(scenario, robot_id: str, plans: dict) -> None:
         plans[robot_id] = np.array([script.input_at(m) for m in range(length)])
         return
     if robot.controller == "waypoints":
-        target = VirtualTarget(robot.pose, robot.route, dt)
+        target = VirtualTarget(robot.pose, robot.route, dt, scenario.obstacles)
         ahead = [target.pose()]
         for _ in range(length):
             target.s = min(target.s + robot.route.speed * dt, target.total)

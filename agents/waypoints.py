@@ -6,7 +6,9 @@ then the waypoints, straight segments) at `speed`, heading along its segment. Th
 slot `gap` behind it with the conventional MPC (7)-(8) (agents/dualmode.py, no terminal region),
 so the same problem, solver and avoidance constraints serve the root and the followers: with
 avoidance on, the root bends its path round obstacles and robots in range, and the formation
-follows it. The target's plan is its own motion: `speed` straight on (it knows no corners ahead),
+follows it. With route.clearance > 0 the path is first planned round the scenario's obstacles
+(agents/routes.py): the MPC's short horizon cannot find its way round an obstacle on the route.
+The target's plan is its own motion: `speed` straight on (it knows no corners ahead),
 none at the end of the path.
 
 The target waits for the root: it moves on only while the root is within two gaps of it, so a
@@ -24,6 +26,7 @@ import numpy as np
 from agents.dualmode import MPCController
 from agents.formation import SetPoint
 from agents.mpc import MPCParams
+from agents.routes import RouteError, planned_path
 from agents.types import Decision, Observation
 
 
@@ -32,14 +35,21 @@ class Route:
     waypoints: tuple[tuple[float, float], ...]
     speed: float  # the target's speed along the path
     gap: float  # the root's slot: this far behind the target
+    clearance: float = 0.0  # > 0: the path planned round the obstacles this far from their edges (agents/routes.py)
 
 
 class VirtualTarget:
-    """A point moving along a polyline, s its arc length."""
+    """A point moving along a polyline, s its arc length: the route from start, planned round
+    the obstacles when route.clearance > 0."""
 
-    def __init__(self, start, route: Route, dt: float):
-        points = [tuple(map(float, start[:2]))]
-        for p in route.waypoints:
+    def __init__(self, start, route: Route, dt: float, obstacles=()):
+        given = [tuple(map(float, start[:2])), *route.waypoints]
+        try:
+            path = planned_path(given, obstacles, route.clearance)
+        except RouteError:  # only from a start mid-run (a route change): the scenario's own start was checked at parse
+            path = given
+        points = [tuple(map(float, path[0]))]
+        for p in path[1:]:
             if math.dist(points[-1], p) > 0:
                 points.append((float(p[0]), float(p[1])))
         self.points = np.array(points)
@@ -80,7 +90,7 @@ class WaypointController:
     """The root's controller: MPC on the slot behind the virtual target (mode "mpc")."""
 
     def __init__(self, route: Route, *, start, dt: float, params: MPCParams, radius: float = 0.0, obstacles=()):
-        self.target = VirtualTarget(start, route, dt)
+        self.target = VirtualTarget(start, route, dt, obstacles)
         self.horizon = params.horizon
         self.mpc = MPCController(dt=dt, setpoint=SetPoint.from_cartesian(-route.gap, 0.0), params=params,
                                  radius=radius, obstacles=obstacles)

@@ -478,7 +478,8 @@ def cmd_encounters(args) -> int:
     print(f"pairs under the safety distance: {summary['unsafe_trials']} of {summary['trials']} trials "
           f"(besides {summary['unsafe_at_start']} drawn that close at the start); formations not re-formed: "
           f"{summary['not_reformed']}; smallest distance / safety distance {summary['smallest_ratio']:.3f}"
-          + (f"; unsafe at angles {summary['unsafe_angles']}" if summary["unsafe_angles"] else ""))
+          + (f"; unsafe at angles {summary['unsafe_angles']}" if summary["unsafe_angles"] else "")
+          + (f"; {summary['no_route']} fields left no way through (not run)" if summary["no_route"] else ""))
     (out / "encounters.json").write_text(json.dumps({"scenario": scenario.name, "trials": args.trials, "seed": args.seed,
                                                       "angles": args.angles, "offset": draw.offset if what == "formations" else draw.lateral,
                                                       "overrides": args.overrides,

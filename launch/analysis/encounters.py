@@ -20,7 +20,8 @@ instead: as many obstacles as it has, each centred on a point of the root's rout
 arc length between 15% and 65% of it, where the shipped field lies, which leaves the chain
 about 10 s to re-form) shifted across it by up to `lateral`, of a radius uniform
 between the scenario's smallest and largest, none closer to another than a robot's width (so
-that a robot can pass between), the route itself unchanged.
+that a robot can pass between), the route itself unchanged (the root plans its path round them, agents/routes.py; a field that
+leaves no way through at its route_clearance is counted, not run).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import numpy as np
 from launch.analysis.montecarlo import run_trials
 from launch.analysis.runner import run_in_process
 from launch.analysis.summary import robot_summary, separation
-from protocol.scenario import parse
+from protocol.scenario import ScenarioError, parse
 
 
 @dataclass(frozen=True)
@@ -155,6 +156,7 @@ def run_encounter(tables: dict) -> dict:
     return {"min_distance": closest[0], "closest": [closest[1], closest[2].split(" ", 1)[1]], "min_ratio": ratio,
             "unsafe_at_start": start < 0.0,
             "unsafe_pairs": len(unsafe), "unsafe_steps": sum(p["steps_unsafe"] for p in unsafe),
+            "unsafe_with": sorted({p["between"][1].split(" ", 1)[0] for p in unsafe}),  # "robot", "obstacle"
             "reformed": all(reformed.values()), "not_reformed": sorted(r for r, ok in reformed.items() if not ok)}
 
 
@@ -163,7 +165,10 @@ def _one(job: tuple) -> dict:
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(t + 1)[t])
     if isinstance(draw, FieldDraw):
         tables = obstacle_field(raw, rng, draw)
-        return {"trial": t, "obstacles": tables["obstacles"], **run_encounter(tables)}
+        try:
+            return {"trial": t, "obstacles": tables["obstacles"], **run_encounter(tables)}
+        except ScenarioError as error:  # the field walls the route off at the root's route_clearance
+            return {"trial": t, "obstacles": tables["obstacles"], "no_route": str(error)}
     drawn = draw_encounter(raw, rng, draw)
     return {"trial": t, **drawn, **run_encounter(encounter(raw, **drawn))}
 
@@ -174,11 +179,16 @@ def run_encounters(raw: dict, *, trials: int, seed: int, draw, workers: int, pro
 
 
 def encounter_table(results: list[dict]) -> dict:
+    """The study's figures over the trials that ran (a field with no way through at the root's
+    route_clearance is counted in "no_route", not run)."""
+    blocked = sum("no_route" in r for r in results)
+    results = [r for r in results if "no_route" not in r]
     unsafe = [r for r in results if r["unsafe_pairs"] and not r["unsafe_at_start"]]
-    return {"trials": len(results), "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results),
+    return {"trials": len(results), "no_route": blocked, "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results),
             "not_reformed": sum(not r["reformed"] for r in results),
             "smallest_ratio": min(r["min_ratio"] for r in results),
             "unsafe_angles": sorted(round(r["angle"], 1) for r in unsafe if "angle" in r),
+            "unsafe_with_obstacles": sum("obstacle" in r["unsafe_with"] for r in unsafe),
             "unsafe_trial_ids": [r["trial"] for r in unsafe]}
 
 
@@ -188,6 +198,7 @@ def encounter_picture(results: list[dict], path: Path, title: str, safety: float
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    results = [r for r in results if "no_route" not in r]
     figure, ax = plt.subplots(figsize=(8, 4.5))
     colours = ["tab:red" if r["unsafe_pairs"] else "tab:blue" for r in results]
     if "angle" in results[0]:

@@ -44,7 +44,7 @@ MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "inva
 ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 SBC_KEYS = ("k1", "k2", "d")
 TRACKING_KEYS = ("k", "d", "leader_v", "leader_w")
-SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised", "first_plans")
+SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised", "first_plans", "route_clearance")
 FIRST_PLANS = ("scripts", "estimated", "zeros")  # agents/first_plans.py
 SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "tracking": TRACKING_KEYS, "safety": SAFETY_KEYS}
 ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
@@ -228,6 +228,8 @@ def robot_config(raw: Any, index: int, defaults: dict, dt: float) -> RobotConfig
     avoid = _avoid(safety, names, f"{where}.safety")
     if avoid is not None and mpc is not None:  # only an MPC can avoid; the others are avoided
         mpc = dataclasses.replace(mpc, avoid=avoid)
+    if route is not None:
+        route = dataclasses.replace(route, clearance=_route_clearance(safety, names, f"{where}.safety", radius, avoid))
     return RobotConfig(
         id=rid, pose=pose, controller=controller, leader=leader, setpoint=setpoint, script=script,
         limits=limits, mpc=mpc, terminal=terminal, robust=robust, sbc=sbc, tracking=tracking, safety_radius=radius, route=route,
@@ -311,6 +313,19 @@ def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | Non
     if first_plans not in FIRST_PLANS:
         raise ScenarioError(first_name, f"must be one of {', '.join(map(repr, FIRST_PLANS))}, got {describe(first_plans)}")
     return AvoidParams(range=reach, margin=margin, penalty=penalty, first_plans=first_plans, **flags)
+
+
+def _route_clearance(safety: dict, names: dict[str, str], field: str, radius: float, avoid: AvoidParams | None) -> float:
+    """How far a waypoint root's planned path keeps from the obstacles' edges (agents/routes.py);
+    0: the waypoints as given. Default: with avoidance, twice what the distance constraints keep
+    (the safety radius plus the margin), so that the constraints are not pinned along the way
+    and a follower cutting a corner behind the root has room; without, 0."""
+    default = 2.0 * (radius + avoid.margin) if avoid is not None else 0.0
+    value, name = lookup(safety, names, "route_clearance", field, default)
+    value = as_number(value, name)
+    if value < 0:
+        raise ScenarioError(name, f"must be >= 0, got {value}")
+    return value
 
 
 def _route(table: dict, where: str, limits: InputBounds | None) -> Route:

@@ -1,0 +1,103 @@
+"""A waypoint root's path planned round the obstacles (agents/routes.py): it keeps its clearance,
+goes round a gap too narrow for it, moves a waypoint out of an obstacle, refuses a goal walled
+off, and ends the deadlock of a root stopped in front of two obstacles on its route."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.routes import RouteError, planned_path
+from protocol.scenario import ScenarioError, load, load_raw, parse
+from protocol.scenario.model import Obstacle
+from tests.support import run_summarised, scenario_path
+
+
+def _closest_approach(path: np.ndarray, obstacles) -> float:
+    """The smallest distance from the polyline to an obstacle's edge, sampled every 0.01."""
+    points = np.vstack([np.linspace(a, b, max(2, int(math.dist(a, b) / 0.01))) for a, b in zip(path, path[1:])])
+    return min(float(np.hypot(*(points - o.center).T).min()) - o.radius for o in obstacles)
+
+
+def _length(path: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(path, axis=0).T).sum())
+
+
+def test_without_obstacles_or_clearance_the_route_is_as_given():
+    points = [(0.0, 0.0), (50.0, 0.0), (100.0, 20.0)]
+    assert np.array_equal(planned_path(points, (), 8.0), np.array(points))
+    assert np.array_equal(planned_path(points, (Obstacle((50.0, 0.0), 5.0),), 0.0), np.array(points))
+
+
+def test_an_obstacle_on_the_route_is_passed_at_the_clearance_and_not_much_further():
+    obstacle = Obstacle((50.0, 0.0), 10.0)
+    path = planned_path([(0.0, 0.0), (100.0, 0.0)], (obstacle,), 8.0)
+    assert _closest_approach(path, (obstacle,)) >= 8.0 - 1e-6
+    # the shortest way round a disc of 18: two tangents and an arc, 103.9 + ...; the polygon is within 1 %
+    R = 18.0
+    tangent = math.sqrt(50.0**2 - R**2)
+    shortest = 2 * tangent + R * (math.pi - 2 * math.acos(R / 50.0))
+    assert shortest <= _length(path) <= 1.01 * shortest
+    assert tuple(path[0]) == (0.0, 0.0) and tuple(path[-1]) == (100.0, 0.0)
+
+
+def test_a_gap_narrower_than_the_clearance_is_gone_round_not_through():
+    # edges 7.7 apart across the route: a robot of radius 3 with margin 1 needs 8 (the deadlock traced in docs/avoidance.md)
+    pair = (Obstacle((50.0, 14.85), 11.0), Obstacle((50.0, -14.85), 11.0))
+    path = planned_path([(0.0, 0.0), (100.0, 0.0)], pair, 8.0)
+    assert _closest_approach(path, pair) >= 8.0 - 1e-6
+    assert np.abs(path[:, 1]).max() > 14.85 + 11.0  # round the outside of one of them
+
+
+def test_a_waypoint_inside_an_obstacle_is_moved_out_to_the_clearance():
+    obstacle = Obstacle((50.0, 0.0), 10.0)
+    path = planned_path([(0.0, 0.0), (52.0, 3.0), (100.0, 0.0)], (obstacle,), 8.0)
+    assert _closest_approach(path, (obstacle,)) >= 8.0 - 1e-6
+    moved = np.array([50.0, 0.0]) + 18.0 * np.array([2.0, 3.0]) / math.hypot(2.0, 3.0)
+    assert np.min(np.hypot(*(path - moved).T)) < 1e-9  # on the way, where the waypoint was pushed radially
+
+
+def test_a_goal_walled_off_is_refused_and_the_scenario_names_the_waypoints():
+    ring = tuple(Obstacle((100.0 + 20.0 * math.cos(a), 20.0 * math.sin(a)), 6.0) for a in np.linspace(0, 2 * math.pi, 12, endpoint=False))
+    with pytest.raises(RouteError):
+        planned_path([(0.0, 0.0), (100.0, 0.0)], ring, 8.0)
+    raw = load_raw(scenario_path("obstacle-field"))
+    raw["obstacles"] = [{"center": list(o.center), "radius": o.radius} for o in ring]
+    raw["robots"][0]["waypoints"] = [[100.0, 0.0]]
+    with pytest.raises(ScenarioError) as error:
+        parse(raw)
+    assert error.value.field == "robots.1.waypoints" and "route_clearance" in str(error.value)
+    raw["defaults"]["safety"]["route_clearance"] = 0.0  # as given: the distance constraints alone
+    assert parse(raw).robot("1").route.clearance == 0.0
+
+
+def test_route_clearance_defaults_to_twice_the_safety_radius_and_margin_with_avoidance_and_0_without():
+    path = scenario_path("obstacle-field")
+    assert load(path).robot("1").route.clearance == 2 * (3.0 + 1.0)
+    assert load(path, ["defaults.safety.avoid=false"]).robot("1").route.clearance == 0.0
+    with pytest.raises(ScenarioError) as error:
+        load(path, ["defaults.safety.route_clearance=-1"])
+    assert error.value.field == "defaults.safety.route_clearance"
+
+
+def test_a_root_no_longer_stops_in_front_of_obstacles_across_its_route():
+    """Random field 2 of `fleet encounters obstacle-field` (seed 1): two obstacles 7.7 apart at
+    the edges across the route. With the waypoints as given the root stops there at 12 s and the
+    chain with it; with the planned path every follower re-forms and no pair comes too close."""
+    field = [((193.97, -5.40), 10.95), ((347.92, 73.94), 11.09), ((259.99, 31.16), 11.54), ((362.54, 45.85), 9.86),
+             ((261.30, 60.64), 10.30), ((120.40, -20.30), 10.61)]
+    raw = load_raw(scenario_path("obstacle-field"))
+    raw["obstacles"] = [{"center": list(c), "radius": r} for c, r in field]
+    raw["defaults"]["safety"]["route_clearance"] = 0.0
+    _, given, _ = run_summarised(parse(raw))
+    assert np.hypot(*(given.poses[-1, 0, :2] - given.poses[75, 0, :2])) < 1.0  # the root stood from 15 s on
+    del raw["defaults"]["safety"]["route_clearance"]
+    _, planned, summary = run_summarised(parse(raw))
+    assert summary["unsafe_pairs"] == []
+    for rid, robot in summary["robots"].items():
+        if robot["leader"] is not None:
+            err = robot["final_error"]
+            assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
+    assert planned.poses[-1, 0, 0] > 600.0  # the root reached its route's last leg
