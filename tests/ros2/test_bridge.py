@@ -155,7 +155,12 @@ def test_time_out_loss_and_bad_odometry_stop_robots_and_never_reach_an_agent(tmp
     assert events.get("odom_nonfinite", 0) >= 1 and events.get("odom_jump", 0) >= 1 and events.get("odom_frame", 0) >= 1, events
     poses = trace["poses"][:, 2]  # robot 3
     assert np.all(np.isfinite(poses))
-    assert np.max(np.hypot(*np.diff(poses[:, :2], axis=0).T)) <= 0.22 * 0.1 * 2.0
+    # the injected jump is 10 m. A real step of the recorded pose is at most what the robot drives
+    # (0.22 m/s) in a step plus the odometry timeout (0.5 s): the world holds the latest accepted
+    # odometry, which may be that old, and the next may bring all of the motion since (a stalled
+    # simulator or bridge: 0.070 m in one step at t = 1.9 s of a run, where 0.044 was allowed by a
+    # step's motion alone, with the world on time)
+    assert np.max(np.hypot(*np.diff(poses[:, :2], axis=0).T)) <= 0.22 * (0.1 + 0.5)
 
 
 def test_stale_odometry_and_a_stopped_bridge_leave_robots_at_zero(tmp_path, observer):
