@@ -193,6 +193,15 @@ def cmd_check(args) -> int:
             print(f"  robot {robot.id}: avoids robots and obstacles within {a.range:g} (safety radius "
                   f"{robot.safety_radius:g}, margin {a.margin:g}; {needs}{'; short range accepted' if a.accept_short_range else ''}); "
                   f"gives way to (avoids the predicted paths of) {', '.join(ahead) or 'nobody'}, avoids the others as they stand")
+        if robot.route is not None and robot.route.clearance > 0 and scenario.obstacles:
+            import numpy as np
+
+            from agents.routes import planned_path
+
+            path = planned_path([robot.pose[:2], *robot.route.waypoints], scenario.obstacles, robot.route.clearance)
+            length = float(np.hypot(*np.diff(path, axis=0).T).sum())
+            print(f"  robot {robot.id}: route planned round the obstacles, {robot.route.clearance:g} from their edges: "
+                  f"{len(path)} points, {length:.1f} long ({' '.join(f'({x:.0f}, {y:.0f})' for x, y in path)})")
     return 0
 
 

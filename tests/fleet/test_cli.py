@@ -62,3 +62,12 @@ def test_control_code_imports_neither_zenoh_nor_rerun():
         "bad = [m for m in ('zenoh', 'rerun') if m in sys.modules]; sys.exit(1 if bad else 0)"
     )
     assert subprocess.run([FLEET[0], "-c", code], timeout=120).returncode == 0
+
+
+def test_check_prints_a_waypoint_roots_route_planned_round_the_obstacles():
+    result = subprocess.run([*FLEET, "check", "obstacle-field"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "robot 1: route planned round the obstacles, 8 from their edges: 11 points" in result.stdout
+    given = subprocess.run([*FLEET, "check", "obstacle-field", "--set", "defaults.safety.route_clearance=0"],
+                           capture_output=True, text=True, timeout=60)
+    assert given.returncode == 0 and "route planned" not in given.stdout

@@ -8,6 +8,7 @@ robots in the scenario's order):
   map                      translated by minus the robots' mean position at every step: the
                            world view follows the fleet (blueprint.py)
   map/obstacles            the scenario's obstacles (grey circles), static
+  map/routes               each waypoint root's path, planned round the obstacles (agents/routes.py), static
   map/robots, map/bodies   an arrow per robot in a ring (as the paper draws robots; the ring is its
                            safety circle, of radius safety.radius), labelled up to 12 robots
   map/dots                 a dot per robot of a fixed size on screen, so a robot shows at any zoom
@@ -59,6 +60,7 @@ import time
 import numpy as np
 import rerun as rr
 
+from agents.routes import planned_path
 from protocol.scenario import Scenario
 from protocol.scenario.model import SAFETY_RADIUS
 from world.model import fleet_rollout
@@ -180,8 +182,9 @@ class Recording:
                                                   colors=[(90, 90, 90)] * len(obstacles), line_radii=0.5 * self.unit,
                                                   labels=[f"obstacle {m}" for m in range(len(obstacles))]), static=True)
         rr.log("map/edges", rr.LineStrips2D.from_fields(colors=[(90, 90, 90)], radii=0.15 * self.unit), static=True)
-        routes = [(n, [r.pose[:2], *r.route.waypoints]) for n, r in enumerate(self.scenario.robots) if r.route is not None]
-        if routes:  # a waypoint root's path, thin, in its colour
+        routes = [(n, planned_path([r.pose[:2], *r.route.waypoints], obstacles, r.route.clearance))
+                  for n, r in enumerate(self.scenario.robots) if r.route is not None]
+        if routes:  # a waypoint root's path (planned round the obstacles, agents/routes.py), thin, in its colour
             rr.log("map/routes", rr.LineStrips2D([points for _, points in routes], colors=[self.colours[n] for n, _ in routes],
                                                  radii=0.2 * self.unit, labels=[f"route of {self.ids[n]}" for n, _ in routes]), static=True)
 
