@@ -30,6 +30,12 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
   sequence it predicts (u^T(k), then the 2b rollout) keeps every distance; otherwise the robot
   leaves terminal mode for this step and solves (7) with the constraints (status says so).
 - The warm start is kept only if it keeps every distance too.
+- Braking (avoid.brake, default on): when the plan chosen still intrudes, braking (the speed in
+  U nearest 0 with w = 0 over the horizon, within the rate limits) is applied instead where its
+  predicted clearance is larger. The SQP's linearised constraints can miss a way out that a
+  robot able to stop always has against an obstacle or a robot driving on ahead of it: in random
+  obstacle fields followers drove into one another's and the obstacles' safety distances with
+  the solver's plan (docs/avoidance.md). The step counts as avoiding ("active" or "relaxed").
 - Decision.avoid: "off" (nothing in range), "clear" (in range, no constraint binds), "active"
   (a distance constraint binds: the plan is bent by it), "relaxed" (the plan intrudes: the
   exact penalty's slack is in use); Decision.clearance: the smallest predicted distance minus
@@ -150,11 +156,27 @@ class MPCController:
         self.last_mpc = {"candidate": candidate, "candidate_cost": cand_cost, "candidate_excess": cand_excess,
                          "candidate_errors": cand_errors,
                          "used_excess": cand_excess if used is candidate else result.terminal_excess}
-        plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
         clearance = cand_clear if used is candidate else result.clearance
+        if near and clearance < -self.INTRUSION and self.params.avoid.brake:
+            used, cost, clearance, status = self._brake_if_safer(used, cost, clearance, status, p)
+        plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
         avoid, clearance = (self._avoid_word(clearance), clearance) if near else ("off", None)
+        if status.startswith("braking"):  # the distance constraints made the plan, whatever the clearance now
+            avoid = "relaxed" if clearance < -self.INTRUSION else "active"
         return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status,
                         avoid=avoid, clearance=clearance)
+
+    def _brake_if_safer(self, used, cost, clearance, status, p):
+        """The plan intrudes: braking (the speed in U nearest 0, w = 0, within the rate limits from
+        u(k-1)) if that keeps more distance; what the solver could not find, a robot that can
+        stop always has against a static obstacle and a robot that drives on ahead of it."""
+        bounds = self.params.bounds
+        stop = np.tile([min(max(0.0, bounds.v_min), bounds.v_max), min(max(0.0, bounds.w_min), bounds.w_max)], (self.horizon, 1))
+        braking = self._within_rates(stop)
+        brake_cost, _, _, brake_clear = self.ocp.evaluate(braking, p)
+        if not brake_clear > clearance:
+            return used, cost, clearance, status
+        return braking, brake_cost, brake_clear, f"braking (the plan found intruded by {-clearance:.3g}); {status}"
 
     def _within_rates(self, plan: np.ndarray) -> np.ndarray:
         """plan (H, 2) brought within the rate limits step by step from u(k-1); itself without them."""

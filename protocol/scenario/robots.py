@@ -44,7 +44,8 @@ MPC_KEYS = ("H", "Q", "R", "r", "band", "penalty", "max_iter", "terminal", "inva
 ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 SBC_KEYS = ("k1", "k2", "d")
 TRACKING_KEYS = ("k", "d", "leader_v", "leader_w")
-SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised", "first_plans", "route_clearance")
+SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised", "first_plans", "route_clearance",
+               "brake")
 FIRST_PLANS = ("scripts", "estimated", "zeros")  # agents/first_plans.py
 SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "tracking": TRACKING_KEYS, "safety": SAFETY_KEYS}
 ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
@@ -305,8 +306,8 @@ def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | Non
         raise ScenarioError(names.get("margin", f"{field}.margin"), f"must be >= 0, got {margin}")
     penalty = positive(as_number(*lookup(safety, names, "penalty", field, 1e5)), names.get("penalty", f"{field}.penalty"))
     flags = {}
-    for key in ("accept_short_range", "prioritised"):
-        flags[key], flag_name = lookup(safety, names, key, field, False)
+    for key, default in (("accept_short_range", False), ("prioritised", False), ("brake", True)):
+        flags[key], flag_name = lookup(safety, names, key, field, default)
         if not isinstance(flags[key], bool):
             raise ScenarioError(flag_name, f"must be true or false, got {describe(flags[key])}")
     first_plans, first_name = lookup(safety, names, "first_plans", field, "scripts")

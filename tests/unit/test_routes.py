@@ -1,6 +1,7 @@
-"""A waypoint root's path planned round the obstacles (agents/routes.py): it keeps its clearance,
-goes round a gap too narrow for it, moves a waypoint out of an obstacle, refuses a goal walled
-off, and ends the deadlock of a root stopped in front of two obstacles on its route."""
+"""Obstacle fields: a waypoint root's path planned round the obstacles (agents/routes.py) keeps
+its clearance, goes round a gap too narrow for it, moves a waypoint out of an obstacle, refuses a
+goal walled off, and ends the deadlock of a root stopped in front of two obstacles on its route;
+and a follower whose plan intrudes brakes (agents/dualmode.py)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import numpy as np
 import pytest
 
 from agents.routes import RouteError, planned_path
+from launch.analysis.runner import run_in_process
+from launch.analysis.summary import build_summary
 from protocol.scenario import ScenarioError, load, load_raw, parse
 from protocol.scenario.model import Obstacle
 from tests.support import run_summarised, scenario_path
@@ -101,3 +104,27 @@ def test_a_root_no_longer_stops_in_front_of_obstacles_across_its_route():
             err = robot["final_error"]
             assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
     assert planned.poses[-1, 0, 0] > 600.0  # the root reached its route's last leg
+
+
+def test_a_follower_whose_plan_intrudes_brakes_instead_of_driving_into_the_robot_ahead():
+    """Random field 106 (seed 1): robot 4 stops among the obstacles; robot 5's solved plan
+    predicts an intrusion and drives on at 50. Without braking it came 0.99 from robot 4 and
+    robots came under an obstacle's safety distance; braking (the default) keeps every pair and
+    obstacle at its distance, and the steps it braked say so."""
+    field = [((449.4026541793745, 52.958937110431705), 9.45114649753738), ((198.86606392272327, 22.4671190577714), 8.895488386952108),
+             ((415.6289926109365, 59.954046843358626), 13.94335725280015), ((381.9304443172227, 49.92550413720719), 13.014863277512326),
+             ((127.88494198420925, 8.584254322570503), 9.470485239931413), ((118.07581445434627, -21.99173821077838), 14.584406082744277)]
+    # (as drawn: the runs are chaotic enough round the obstacles that rounding the field changes them)
+    raw = load_raw(scenario_path("obstacle-field"))
+    raw["obstacles"] = [{"center": list(c), "radius": r} for c, r in field]
+    raw["defaults"]["safety"]["brake"] = False
+    _, _, driven = run_summarised(parse(raw))
+    assert driven["unsafe_pairs"] and driven["unsafe_pairs"][0]["min_distance"] < 3.0, driven["unsafe_pairs"]
+    del raw["defaults"]["safety"]["brake"]
+    scenario = parse(raw)
+    braked = []
+    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: braked.extend(
+        (k, d) for d in decisions if "braking" in d.status))
+    assert braked and all(d.avoid in ("active", "relaxed") and d.u[0] == 0.0 and d.u[1] == 0.0 for _, d in braked)
+    summary = build_summary(scenario, record, mode="in-process")
+    assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
