@@ -46,8 +46,9 @@ def test_with_avoidance_lockstep_over_zenoh_is_bit_identical_to_in_process(name,
 
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_with_avoidance_in_real_time_no_pair_comes_closer(name, tmp_path):
-    # wedge7-scattered's encounters are those of forming up (in process: avoidance acts up to step 10, 2 s): its first 15 s
-    short = ("--set", "scenario.duration=15.0") if name == "wedge7-scattered" else ()
+    # wedge7-scattered's encounters are those of forming up (in process: avoidance acts up to step 10, 2 s): its first 15 s;
+    # obstacle-field's, passing the obstacles (in process every robot's closest approach to each is by step 103): its first 22 s
+    short = {"wedge7-scattered": ("--set", "scenario.duration=15.0"), "obstacle-field": ("--set", "scenario.duration=22.0")}.get(name, ())
     result = run_fleet(tmp_path, name, "--mode", "realtime", "--rtf", "2", *short)
     assert result.returncode == 0, result.stderr[-3000:]
     summary = summary_of(tmp_path)
