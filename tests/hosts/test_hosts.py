@@ -149,7 +149,10 @@ def test_a_host_cut_for_longer_than_rejoin_within_is_repaired_round_by_a_world_o
     1-2-4-5 re-forms and the run exits 0."""
     route = tmp_path / "route.toml"
     route.write_text("[robots.1]\nscript = [[30.0, 0.0, 30.0]]\n")  # straight on, as before: only the path of the query is new
-    args = (*FASTER, "--set", "scenario.duration=20.0", "--set", "robots.1.script=[[30.0, 0.0, 30.0]]",
+    # 30 s: the cut comes after this test's own `fleet ctl` processes, whose start takes seconds of wall time when the
+    # machine is loaded (a fresh clone at 10 % steal: the route at step 92, the loss at 115, the repair at 156, and
+    # of a run of 20 s the 44 steps left did not bring robot 4 the 20 to its new slot: 1.6 off)
+    args = (*FASTER, "--set", "scenario.duration=30.0", "--set", "robots.1.script=[[30.0, 0.0, 30.0]]",
             "--set", "supervision.on_lost='reparent'", "--set", "supervision.rejoin_within=0.5")
     with HostedFleet(tmp_path, CHAIN, {"B": "3", "C": "world,4,5"}, *args) as fleet:
         fleet.run_info()
