@@ -61,19 +61,12 @@ class RemoteHost:
     def poll(self) -> None:
         with self._lock:
             events, self._events = self._events, []
+        was = self.reachable
         for kind, value in events:
-            if kind == "token" and self._closing:
-                continue  # the daemon moves its channel back to its own session: not an outage
             if kind == "token":
-                appeared, instance = value
-                was = self.reachable
-                (self._live.add if appeared else self._live.discard)(instance)
-                if was and not self.reachable:
-                    self.unreachable.append([time.monotonic(), None])
-                    self.log.warning("host %s unreachable (its daemon's token vanished)", self.name)
-                elif not was and self.reachable and self.unreachable and self.unreachable[-1][1] is None:
-                    self.unreachable[-1][1] = time.monotonic()
-                    self.log.warning("host %s reachable again after %.2f s", self.name, self.unreachable[-1][1] - self.unreachable[-1][0])
+                if not self._closing:  # closing, the daemon moves its channel back to its own session: not an outage
+                    appeared, instance = value
+                    (self._live.add if appeared else self._live.discard)(instance)
                 continue
             try:
                 message = self.key.open(FROM_HOST, value)
@@ -91,6 +84,18 @@ class RemoteHost:
                     path.write_text(message["log"])
             elif "re" in message:
                 self._replies[message["re"]] = message
+        self._note_reachability(was)
+
+    def _note_reachability(self, was: bool) -> None:
+        """Judged over a poll's events together: moving its channel to its host's router, the
+        daemon declares a new token and drops the old, and the two may arrive in either order
+        (a zero-length "outage" of host B, [1.307, 1.307] s, in one lockstep run over TLS)."""
+        if was and not self.reachable:
+            self.unreachable.append([time.monotonic(), None])
+            self.log.warning("host %s unreachable (its daemon's token vanished)", self.name)
+        elif not was and self.reachable and self.unreachable and self.unreachable[-1][1] is None:
+            self.unreachable[-1][1] = time.monotonic()
+            self.log.warning("host %s reachable again after %.2f s", self.name, self.unreachable[-1][1] - self.unreachable[-1][0])
 
     def request(self, op: str, timeout: float | None = None, **fields) -> dict:
         self._seq += 1

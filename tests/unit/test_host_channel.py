@@ -123,3 +123,36 @@ def test_fleet_host_and_fleet_keys_refuse_bad_arguments(tmp_path, capsys, keys):
     Path(tmp_path / "bad.host").write_text("{}")
     assert main(["host", "--name", "B", "--key", str(tmp_path / "bad.host"), "--connect", "tcp/127.0.0.1:7447"]) == 2
     assert "not a host key file" in capsys.readouterr().err
+
+
+class _Session:
+    """Enough of a Zenoh session for RemoteHost to declare its publisher and subscribers on."""
+
+    def declare_publisher(self, key):
+        return None
+
+    def declare_subscriber(self, key, callback, **options):
+        return None
+
+    def liveliness(self):
+        return self
+
+
+def test_a_daemon_moving_its_channel_is_no_outage_whichever_token_arrives_first_but_a_vanished_one_is(keys):
+    import logging
+
+    from launch.hosts.remote import RemoteHost
+
+    host = RemoteHost("B", load_key(keys / "B.host"), _Session(), "run", logging.getLogger("test"))
+    host._events = [("token", (True, "old"))]
+    host.poll()
+    assert host.reachable and host.unreachable == []
+    host._events = [("token", (False, "old")), ("token", (True, "new"))]  # the move, the old token's end seen first
+    host.poll()
+    assert host.reachable and host.unreachable == []
+    host._events = [("token", (False, "new"))]  # a cut link: an outage, open until the token returns
+    host.poll()
+    assert not host.reachable and len(host.unreachable) == 1 and host.unreachable[0][1] is None
+    host._events = [("token", (True, "new"))]
+    host.poll()
+    assert host.reachable and host.unreachable[0][1] is not None
