@@ -157,26 +157,27 @@ class MPCController:
                          "candidate_errors": cand_errors,
                          "used_excess": cand_excess if used is candidate else result.terminal_excess}
         clearance = cand_clear if used is candidate else result.clearance
-        if near and clearance < -self.INTRUSION and self.params.avoid.brake:
-            used, cost, clearance, status = self._brake_if_safer(used, cost, clearance, status, p)
+        braking = self._braking(clearance, p) if near and clearance < -self.INTRUSION and self.params.avoid.brake else None
+        if braking is not None:
+            status = f"braking (the plan found intruded by {-clearance:.3g}); {status}"
+            used, cost, clearance = braking
         plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
         avoid, clearance = (self._avoid_word(clearance), clearance) if near else ("off", None)
-        if status.startswith("braking"):  # the distance constraints made the plan, whatever the clearance now
+        if braking is not None:  # the distance constraints made the plan, whatever the clearance now
             avoid = "relaxed" if clearance < -self.INTRUSION else "active"
         return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status,
                         avoid=avoid, clearance=clearance)
 
-    def _brake_if_safer(self, used, cost, clearance, status, p):
-        """The plan intrudes: braking (the speed in U nearest 0, w = 0, within the rate limits from
-        u(k-1)) if that keeps more distance; what the solver could not find, a robot that can
-        stop always has against a static obstacle and a robot that drives on ahead of it."""
+    def _braking(self, clearance: float, p):
+        """(plan, cost, clearance) of braking (the speed in U nearest 0, w = 0, within the rate
+        limits from u(k-1)) if it keeps more distance than `clearance`, the intruding plan's; else
+        None. What the solver could not find, a robot that can stop always has against a static
+        obstacle and a robot that drives on ahead of it."""
         bounds = self.params.bounds
         stop = np.tile([min(max(0.0, bounds.v_min), bounds.v_max), min(max(0.0, bounds.w_min), bounds.w_max)], (self.horizon, 1))
-        braking = self._within_rates(stop)
-        brake_cost, _, _, brake_clear = self.ocp.evaluate(braking, p)
-        if not brake_clear > clearance:
-            return used, cost, clearance, status
-        return braking, brake_cost, brake_clear, f"braking (the plan found intruded by {-clearance:.3g}); {status}"
+        plan = self._within_rates(stop)
+        cost, _, _, kept = self.ocp.evaluate(plan, p)
+        return (plan, cost, kept) if kept > clearance else None
 
     def _within_rates(self, plan: np.ndarray) -> np.ndarray:
         """plan (H, 2) brought within the rate limits step by step from u(k-1); itself without them."""
