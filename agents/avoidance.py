@@ -43,7 +43,7 @@ class AvoidParams:
     accept_short_range: bool = False  # run even where `range` is shorter than needed_range says (the risk taken knowingly)
     prioritised: bool = False  # avoid only the robots ranked before it and those that do not avoid (Scenario.ignored_by)
     first_plans: str = "scripts"  # how the others are predicted at k = 0: "scripts", "estimated" or "zeros" (agents/first_plans.py)
-    brake: bool = True  # a plan that intrudes gives way to braking where braking keeps more distance (agents/dualmode.py)
+    brake: bool = True  # the emergency manoeuvres: braking or escaping where a plan intrudes, braking before a robot as it stands (agents/dualmode.py)
 
 
 @dataclass(frozen=True)

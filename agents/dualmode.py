@@ -30,12 +30,17 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
   sequence it predicts (u^T(k), then the 2b rollout) keeps every distance; otherwise the robot
   leaves terminal mode for this step and solves (7) with the constraints (status says so).
 - The warm start is kept only if it keeps every distance too.
-- Braking (avoid.brake, default on): when the plan chosen still intrudes, braking (the speed in
-  U nearest 0 with w = 0 over the horizon, within the rate limits) is applied instead where its
-  predicted clearance is larger. The SQP's linearised constraints can miss a way out that a
-  robot able to stop always has against an obstacle or a robot driving on ahead of it: in random
-  obstacle fields followers drove into one another's and the obstacles' safety distances with
-  the solver's plan (docs/avoidance.md). The step counts as avoiding ("active" or "relaxed").
+- Emergency manoeuvres (avoid.brake, default on; docs/avoidance.md):
+  - When the plan chosen still intrudes, the best of braking (the speed in U nearest 0, w = 0)
+    and U's top speed straight on or turning hard either way is applied instead, where it keeps
+    more distance. The SQP's linearised constraints can miss a way out: in random obstacle
+    fields followers drove into one another's and the obstacles' safety distances with the
+    solver's plan, and robots scattered beside a scripted root's path stayed in its way.
+  - When the next step would end within a robot's required distance of where that robot stands
+    now, and braking stops this robot within the step, it brakes. The others' plans are one step
+    old when used (the Algorithm's transmit step): a robot ahead that brakes at k is where it
+    stands at k+1, not where its plan put it.
+  - The step counts as avoiding ("active" or "relaxed"); its status says which and why.
 - Decision.avoid: "off" (nothing in range), "clear" (in range, no constraint binds), "active"
   (a distance constraint binds: the plan is bent by it), "relaxed" (the plan intrudes: the
   exact penalty's slack is in use); Decision.clearance: the smallest predicted distance minus
@@ -55,6 +60,7 @@ from agents.mpc import FormationOCP, MPCParams, OCPResult, terminal_measure
 from agents.plans import initial_plan, shift_plan
 from agents.terminal import TerminalFunctions
 from agents.types import Decision, Observation
+from world.model import step_poses
 
 
 class MPCController:
@@ -84,6 +90,7 @@ class MPCController:
         self.slots = None if params.avoid is None else Slots(params.avoid, params.horizon, radius, obstacles)
         self._left_terminal = False
         self._before = None  # u(k-1), the rate limits' reference (None at k = 0)
+        self._standing = None  # the robots in range as they stand at k (the one-step rule of _emergency)
 
     def in_terminal_region(self, x_e) -> bool:
         r = self.params.terminal_radius
@@ -95,6 +102,7 @@ class MPCController:
         x_e = cartesian_error(q_i, q_j, self.setpoint.cartesian)
         self.last_mpc = None
         slots, near = self.slots.fill(q_j, obs.neighbours) if self.slots is not None else (None, 0)
+        self._standing = self._standing_required(obs.neighbours) if near else None
         decision = None
         if self.in_terminal_region(x_e):
             decision = self._terminal_step(q_i, q_j, leader_plan)
@@ -116,7 +124,7 @@ class MPCController:
     def _if_safe(self, decision: Decision, p) -> Decision | None:
         """The terminal decision, if the sequence it predicts keeps every distance, else None."""
         clearance = self.ocp.evaluate(np.vstack([decision.u, decision.plan[:-1]]), p)[3]
-        if clearance < 0:
+        if clearance < 0 or self._guard(p[0:3], decision.u) < -self.INTRUSION:
             self._left_terminal = True
             return None
         return dataclasses.replace(decision, avoid=self._avoid_word(clearance), clearance=clearance)
@@ -157,27 +165,73 @@ class MPCController:
                          "candidate_errors": cand_errors,
                          "used_excess": cand_excess if used is candidate else result.terminal_excess}
         clearance = cand_clear if used is candidate else result.clearance
-        braking = self._braking(clearance, p) if near and clearance < -self.INTRUSION and self.params.avoid.brake else None
-        if braking is not None:
-            status = f"braking (the plan found intruded by {-clearance:.3g}); {status}"
-            used, cost, clearance = braking
+        emergency = self._emergency(q_j, used, clearance, p) if near and self.params.avoid.brake else None
+        if emergency is not None:
+            used, cost, clearance, why = emergency
+            status = f"{why}; {status}"
         plan = shift_plan(used, self._tail(q_i, q_j, leader_plan, used))
         avoid, clearance = (self._avoid_word(clearance), clearance) if near else ("off", None)
-        if braking is not None:  # the distance constraints made the plan, whatever the clearance now
+        if emergency is not None:  # the distance constraints made the plan, whatever the clearance now
             avoid = "relaxed" if clearance < -self.INTRUSION else "active"
         return Decision(u=used[0].copy(), plan=plan, mode=mode, cost=cost, solve_ms=result.solve_ms, status=status,
                         avoid=avoid, clearance=clearance)
 
-    def _braking(self, clearance: float, p):
-        """(plan, cost, clearance) of braking (the speed in U nearest 0, w = 0, within the rate
-        limits from u(k-1)) if it keeps more distance than `clearance`, the intruding plan's; else
-        None. What the solver could not find, a robot that can stop always has against a static
-        obstacle and a robot that drives on ahead of it."""
+    def _emergency(self, q_j, used, clearance: float, p):
+        """(plan, cost, clearance, why) of a manoeuvre that replaces the plan chosen, or None.
+        - The plan intrudes (clearance < 0): of braking (the speed in U nearest 0, w = 0) and
+          U's top speed straight on or turning at either bound of w (each over the horizon,
+          within the rate limits from u(k-1)), the one that keeps the most distance, if it keeps
+          more than the plan; ties go to braking.
+        - Its first step, or the manoeuvre's, ends within the required distance of a robot in
+          range as it stands at k, and braking stops this robot within the step: braking, if it
+          keeps more distance from them. Every robot's plan is one step old when the others use
+          it (the Algorithm's transmit step); one that stops at k is where it stands at k+1, and
+          only braking then is sure to keep the distance."""
+        chosen, why = None, ""
+        if clearance < -self.INTRUSION:
+            for name, plan in self._manoeuvres():
+                cost, _, _, kept = self.ocp.evaluate(plan, p)
+                if kept > clearance and (chosen is None or kept > chosen[2]):
+                    chosen, why = (plan, cost, kept), f"{name} (the plan found intruded by {-clearance:.3g})"
+        first = (used if chosen is None else chosen[0])[0]
+        guard = self._guard(q_j, first)
+        if guard < -self.INTRUSION:
+            stop = self._stop_plan()
+            if self._guard(q_j, stop[0]) > guard:
+                cost, _, _, kept = self.ocp.evaluate(stop, p)
+                chosen, why = (stop, cost, kept), f"braking (its next step {-guard:.3g} inside a robot's distance where it stands)"
+        return None if chosen is None else (*chosen, why)
+
+    def _manoeuvres(self):
+        """(name, plan) of the emergency manoeuvres, braking first."""
         bounds = self.params.bounds
-        stop = np.tile([min(max(0.0, bounds.v_min), bounds.v_max), min(max(0.0, bounds.w_min), bounds.w_max)], (self.horizon, 1))
-        plan = self._within_rates(stop)
-        cost, _, _, kept = self.ocp.evaluate(plan, p)
-        return (plan, cost, kept) if kept > clearance else None
+        yield "braking", self._stop_plan()
+        for w in (0.0, bounds.w_min, bounds.w_max):
+            yield "escaping", self._within_rates(np.tile([bounds.v_max, min(max(w, bounds.w_min), bounds.w_max)], (self.horizon, 1)))
+
+    def _stop_plan(self) -> np.ndarray:
+        bounds = self.params.bounds
+        stop = [min(max(0.0, bounds.v_min), bounds.v_max), min(max(0.0, bounds.w_min), bounds.w_max)]
+        return self._within_rates(np.tile(stop, (self.horizon, 1)))
+
+    def _guard(self, q_j, u) -> float:
+        """The smallest distance minus required distance at k+1 under u from the robots in range as
+        they stand at k; inf with none in range, or where braking cannot stop this robot in a step
+        (then no standing robot can be kept clear by it)."""
+        if self._standing is None or self._stop_plan()[0, 0] != 0.0:
+            return np.inf
+        at, required = self._standing
+        p = step_poses(np.asarray(q_j, dtype=np.float64)[None, :], np.asarray(u, dtype=np.float64)[None, :], self.dt)[0, :2]
+        return float((np.hypot(*(at - p).T) - required).min())
+
+    def _standing_required(self, neighbours):
+        """(positions (n, 2), required distances (n,)) of the robots in the problem's slots as they
+        stand; None with none."""
+        used = neighbours[: self.params.avoid.neighbours]
+        if not used:
+            return None
+        return (np.array([n.pose[:2] for n in used]),
+                np.array([self.slots.radius + n.radius + self.params.avoid.margin for n in used]))
 
     def _within_rates(self, plan: np.ndarray) -> np.ndarray:
         """plan (H, 2) brought within the rate limits step by step from u(k-1); itself without them."""

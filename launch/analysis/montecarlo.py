@@ -16,7 +16,9 @@ plan applied, J_hat(k+1) the candidate built at k by step 2c and re-evaluated at
        + [J_hat(k+1) - J*(k) + L(x(k+1), u*(k))]         (15): = L(x(k+H+1; k), u^T(k+H)), 0 if that state is in X_f
 
 `diagnose_step` splits every step's excess that way and names the first link of the proof that
-fails (see FAILURES).
+fails (see FAILURES). Steps where a distance constraint bound at k or k+1 (collision avoidance:
+not the paper's problem) are diagnosed but left out of the counts, as the summary's Lemma check
+leaves them out; `lemma_avoiding_checked` says how many there were.
 """
 
 from __future__ import annotations
@@ -105,7 +107,7 @@ def diagnose_step(params, step: LemmaStep, info_k: dict | None, info_next: dict)
             "appended_input_saturated": bool(np.any(np.isclose(appended_input, bounds.lower) | np.isclose(appended_input, bounds.upper))),
             "prediction_change": float(prediction), "candidate_terminal_excess": float(cand_excess),
             "candidate_feasible": bool(feasible), "J_k": float(step.j_k), "J_next": float(step.j_next), "failure": failure,
-            "leader_kept_plan": step.leader_kept_plan}
+            "leader_kept_plan": step.leader_kept_plan, "avoiding": step.avoiding}
 
 
 def run_trial(raw: dict) -> dict:
@@ -135,8 +137,9 @@ def summarise_trial(scenario, record, captured) -> dict:
                      and abs(err["dtheta"]) <= 0.05 and not summary["input_bound_violations"]
                      and not summary["input_rate_violations"] and summary["mode_steps"].get("fallback", 0) == 0)
         steps = diagnosed_steps(scenario, record, robot.id, captured.get(robot.id, {}))
-        held = [s for s in steps if s["leader_kept_plan"]]
-        changed = [s for s in steps if not s["leader_kept_plan"]]
+        # as the summary's Lemma check: a step where a distance constraint bound at k or k+1 is not the paper's problem
+        held = [s for s in steps if s["leader_kept_plan"] and not s["avoiding"]]
+        changed = [s for s in steps if not s["leader_kept_plan"] and not s["avoiding"]]
         bad = [s for s in steps if s["failure"] is not None]
         robots[robot.id] = {
             "leader": robot.leader, "leader_controller": scenario.robot(robot.leader).controller,
@@ -148,6 +151,7 @@ def summarise_trial(scenario, record, captured) -> dict:
             "lemma_worst_excess": max((s["excess"] for s in held), default=None),
             "lemma_leader_changed_checked": len(changed),
             "lemma_leader_changed_violations": sum(s["failure"] is not None for s in changed),
+            "lemma_avoiding_checked": sum(s["avoiding"] for s in steps),
             "lemma_failures": bad,
             "min_separation": min(apart[robot.id]["min_distance"].values(), default=None),  # to any robot or obstacle
             "unsafe_steps": sum(apart[robot.id]["steps_unsafe"].values()),

@@ -1,7 +1,8 @@
 """Obstacle fields: a waypoint root's path planned round the obstacles (agents/routes.py) keeps
 its clearance, goes round a gap too narrow for it, moves a waypoint out of an obstacle, refuses a
 goal walled off, and ends the deadlock of a root stopped in front of two obstacles on its route;
-and a follower whose plan intrudes brakes (agents/dualmode.py)."""
+and the emergency manoeuvres (agents/dualmode.py): a follower whose plan intrudes brakes, one whose
+next step would reach the robot ahead as it stands brakes, one in a root's way escapes."""
 
 from __future__ import annotations
 
@@ -128,3 +129,46 @@ def test_a_follower_whose_plan_intrudes_brakes_instead_of_driving_into_the_robot
     assert braked and all(d.avoid in ("active", "relaxed") and d.u[0] == 0.0 and d.u[1] == 0.0 for _, d in braked)
     summary = build_summary(scenario, record, mode="in-process")
     assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
+
+
+def test_a_follower_brakes_where_its_next_step_would_reach_the_robot_ahead_as_it_stands():
+    """Random field 4 (seed 1): robot 2 slowed from 50 to 1.2 over six steps, each time away from
+    the plan it had sent the step before (28.7 sent for the last, 1.2 applied). Robot 3 used those
+    plans, one step old, and came 3.05 from robot 2 (safety distance 6). The one-step guard
+    (agents/dualmode.py) brakes where the next step would end within the distance of where a robot
+    stands now; with it no pair or obstacle comes under its distance, and the steps it braked say so."""
+    field = [((311.4221085903298, 60.45394467912273), 13.910255307369656), ((372.85014346808475, 54.94232278133968), 9.447006518204686),
+             ((159.17856343767534, -8.670676096889245), 10.84615090178675), ((343.8339449611722, 45.13690292692951), 8.70674750947597),
+             ((450.30085628018463, 60.174221233890705), 11.346407796723314), ((410.2212201695075, 49.52700028766608), 14.394953302100486)]
+    raw = load_raw(scenario_path("obstacle-field"))
+    raw["obstacles"] = [{"center": list(c), "radius": r} for c, r in field]
+    scenario = parse(raw)
+    guarded = []
+    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: guarded.extend(
+        d for d in decisions if "where it stands" in d.status))
+    summary = build_summary(scenario, record, mode="in-process")
+    assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
+    assert guarded and all(d.avoid in ("active", "relaxed") and d.u[0] == 0.0 for d in guarded)
+
+
+def test_a_robot_in_a_scripted_roots_way_escapes_at_top_speed():
+    """wedge7-scattered's Monte Carlo trial 83 (seed 1): robot 2 starts 7.0 from the root, beside
+    its path, and the root drives at it at 30. The solver's plan (16.7, w = 1 from the Algorithm's
+    zeros) left it 5.74 from the root at step 1 (safety distance 6). Of the emergency manoeuvres,
+    top speed turning away keeps the most distance: with it no pair comes under the safety distance."""
+    starts = {"2": [6.3702137865321085, 2.862858866951896, 0.5589604350766905],
+              "3": [-3.1907451831272624, 8.019936083285529, -0.3172358423638313],
+              "4": [-21.508264234744786, 21.112949687461555, -0.3319694095649338],
+              "5": [-45.361197021169446, -4.524927822646017, 0.049846193944636075],
+              "6": [-61.593180097412024, 52.2209443859757, -0.27422989509430423],
+              "7": [-57.893552329406226, -63.79617035645748, -0.4164887060152809]}
+    raw = load_raw(scenario_path("wedge7-scattered"))
+    for robot in raw["robots"]:
+        robot["pose"] = starts.get(robot["id"], robot["pose"])
+    scenario = parse(raw)
+    first = {}
+    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: first.setdefault(k, decisions))
+    summary = build_summary(scenario, record, mode="in-process")
+    assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
+    escaped = [d for d in first[0] if d.status.startswith("escaping")]
+    assert escaped and all(d.u[0] == scenario.robot("2").limits.v_max for d in escaped)
