@@ -31,8 +31,8 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
   leaves terminal mode for this step and solves (7) with the constraints (status says so).
 - The warm start is kept only if it keeps every distance too.
 - Emergency manoeuvres (avoid.brake, default on; docs/avoidance.md):
-  - When the plan chosen still intrudes, the best of braking (the speed in U nearest 0, w = 0)
-    and U's top speed straight on or turning hard either way is applied instead, where it keeps
+  - When the plan chosen still intrudes, the best of braking (the speed in U nearest 0, straight
+    on or turning hard either way) and U's top speed (the same three ways) is applied instead, where it keeps
     more distance. The SQP's linearised constraints can miss a way out: in random obstacle
     fields followers drove into one another's and the obstacles' safety distances with the
     solver's plan, and robots scattered beside a scripted root's path stayed in its way.
@@ -178,8 +178,8 @@ class MPCController:
 
     def _emergency(self, q_j, used, clearance: float, p):
         """(plan, cost, clearance, why) of a manoeuvre that replaces the plan chosen, or None.
-        - The plan intrudes (clearance < 0): of braking (the speed in U nearest 0, w = 0) and
-          U's top speed straight on or turning at either bound of w (each over the horizon,
+        - The plan intrudes (clearance < 0): of braking (the speed in U nearest 0) and U's top
+          speed, each straight on or turning at either bound of w (each over the horizon,
           within the rate limits from u(k-1)), the one that keeps the most distance, if it keeps
           more than the plan; ties go to braking.
         - Its first step, or the manoeuvre's, ends within the required distance of a robot in
@@ -205,7 +205,10 @@ class MPCController:
     def _manoeuvres(self):
         """(name, plan) of the emergency manoeuvres, braking first."""
         bounds = self.params.bounds
-        yield "braking", self._stop_plan()
+        stop = self._stop_plan()
+        yield "braking", stop
+        for w in (bounds.w_min, bounds.w_max):
+            yield "braking", self._within_rates(np.column_stack([stop[:, 0], np.full(self.horizon, w)]))
         for w in (0.0, bounds.w_min, bounds.w_max):
             yield "escaping", self._within_rates(np.tile([bounds.v_max, min(max(w, bounds.w_min), bounds.w_max)], (self.horizon, 1)))
 

@@ -172,3 +172,19 @@ def test_a_robot_in_a_scripted_roots_way_escapes_at_top_speed():
     assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
     escaped = [d for d in first[0] if d.status.startswith("escaping")]
     assert escaped and all(d.u[0] == scenario.robot("2").limits.v_max for d in escaped)
+
+
+def test_a_robot_that_cannot_stop_brakes_while_turning_away_in_an_obtuse_crossing():
+    """crossing-formations' random encounter 181 (seed 1; 127 degrees): b3, which gives way to a3
+    and cannot go slower than 15, drove at 15 then at 50 and came 5.58 from a3 (safety distance 6)
+    with straight braking and the escapes. Braking at 15 while turning at w's bound keeps it clear."""
+    from launch.analysis.encounters import encounter
+
+    raw = load_raw(scenario_path("crossing-formations"))
+    scenario = parse(encounter(raw, angle=127.33238220639234, offset=1.2790920964202375, speed=27.727116731213886))
+    turning = []
+    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: turning.extend(
+        d for d in decisions if d.status.startswith("braking") and d.u[0] == 15.0 and abs(d.u[1]) == 0.3))
+    summary = build_summary(scenario, record, mode="in-process")
+    assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
+    assert turning
