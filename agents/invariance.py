@@ -27,9 +27,10 @@ it transmitted, with v_i in `leader_v` and |w_i| <= `leader_w` ([tracking] keys;
 agents/tracking.py: TrackingParams.leader_motion); the sample's leader inputs are the four corners
 of that box, its centre and three draws inside it. Outside it (a leader turning harder, or
 re-planning) nothing is claimed, and the invariance constraints ([mpc] invariance_steps) are
-what remains. Rate limits ([limits] dv, dw) are not part of the check either: with them, the
-appended input of step 2c is held near the MPC's last input and can leave X_f, which one
-invariance step covers (docs/paper.md).
+what remains. Rate limits ([limits] dv, dw) are not part of the check either; `input_change`
+reports how much the law's input changes from one step to the next on the sample, and where that
+is within them they do not bind in X_f. The appended input of step 2c is held near the MPC's
+last input and can leave X_f, which one invariance step covers (docs/paper.md).
 """
 
 from __future__ import annotations
@@ -79,6 +80,7 @@ class TerminalSet:
     worst_growth: float  # the largest |t(x+)|^2 / r^2 over the sample (<= 1)
     leader: LeaderMotion
     d: float = 0.0  # the law's lever
+    worst_change: tuple[float, float] = (np.inf, np.inf)  # the largest |u^T(x+) - u^T(x)| (v, w) from one step to the next on the sample
 
     @property
     def shape(self) -> tuple[float, float] | None:
@@ -130,6 +132,30 @@ def check(law, bounds: InputBounds, leader: LeaderMotion, beta: float, radius: f
     return margin, float(np.max(np.sum(t * t, axis=0))) / radius**2, n
 
 
+def input_change(law, bounds: InputBounds, leader: LeaderMotion, beta: float, radius: float,
+                 sizes: tuple[int, int] = VERIFY) -> tuple[float, float]:
+    """The largest change (|dv|, |dw|) of the law's input from one step to the next inside X_f:
+    u^T(x+, u_i') - u^T(x, u_i) over the sample's states x, every leader input u_i of the sample
+    and, for the next step, every one again as u_i' that is within `bounds`' rate limits of u_i
+    (the leader's inputs change no faster than the follower's may: a fleet's [defaults.limits];
+    without rate limits, a leader that jumps between any two inputs of its box). Where it is
+    within the rate limits, they never bind in X_f once the law's input is within them of the
+    input before: the closed loop, and so X_f's invariance, is then the unlimited law's."""
+    rng = np.random.default_rng(SEED)
+    states = _states(law.d, beta, radius, sizes, rng)
+    inputs = leader.inputs(rng)
+    m, count = len(inputs), states.shape[1]
+    n = count * m
+    after, u = (np.array(a) for a in _closed_loop(law, n)(np.tile(states, m), np.repeat(inputs.T, count, axis=1)))
+    _, u_next = (np.array(a) for a in _closed_loop(law, n * m)(np.tile(after, m), np.repeat(inputs.T, n, axis=1)))
+    rates = bounds.rates if bounds.rates is not None else np.full(2, np.inf)
+    # column c of u_next: state c % count, leader input (c // count) % m at k, c // n at k+1
+    c = np.arange(n * m)
+    allowed = np.all(np.abs(inputs[c // n] - inputs[(c // count) % m]) <= rates + 1e-12, axis=1)
+    change = np.abs(u_next - np.tile(u, m))[:, allowed]
+    return float(change[0].max()), float(change[1].max())
+
+
 def _passes(margin: float, growth: float) -> bool:
     return margin >= 0.0 and growth <= 1.0 + 1e-9
 
@@ -161,7 +187,7 @@ def _largest(law, bounds: InputBounds, leader: LeaderMotion) -> TerminalSet:
         margin, growth, count = check(law, bounds, leader, beta, used)
         if _passes(margin, growth):
             return TerminalSet(radius=used, beta=beta, checked=count, worst_input_margin=margin, worst_growth=growth,
-                               leader=leader, d=law.d)
+                               leader=leader, d=law.d, worst_change=input_change(law, bounds, leader, beta, used))
     return TerminalSet(radius=None, beta=None, checked=0, worst_input_margin=-np.inf, worst_growth=np.inf, leader=leader,
                        d=law.d)
 
@@ -186,4 +212,5 @@ def _cached(law, bounds: InputBounds, leader: LeaderMotion) -> TerminalSet:
     def compute() -> dict:
         return {k: v for k, v in dataclasses.asdict(_largest(law, bounds, leader)).items() if k != "leader"}
 
-    return TerminalSet(**remembered("terminal-sets", material + sources, compute), leader=leader)
+    found = remembered("terminal-sets", material + sources, compute)
+    return TerminalSet(**{**found, "worst_change": tuple(found["worst_change"])}, leader=leader)

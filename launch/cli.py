@@ -215,9 +215,14 @@ def _terminal_set_line(robot, dt: float) -> str:
     lead = robot.tracking.leader_motion(m.bounds)
     found = terminal_set(SlotTrackingLaw(robot.tracking, robot.setpoint, dt=dt), m.bounds, lead)
     d, beta = m.terminal_shape
+    dv, dw = found.worst_change
+    rates = m.bounds.rates
+    binding = "" if rates is None else (" (within the rate limits: they do not bind in X_f)" if dv <= rates[0] and dw <= rates[1]
+                                        else f" (beyond the rate limits {rates[0]:g}, {rates[1]:g}: they may bind in X_f)")
     return (f"X_f = |[E, {beta:g} d dtheta]| <= {m.terminal_radius:g} (d = {d:g}; computed: on {found.checked} sampled states "
             f"x leader inputs u^T is inside U by >= {found.worst_input_margin:.3f} and |t(x+)|^2 <= {found.worst_growth:.3f} r^2, "
-            f"for a leader keeping its plan with v in [{lead.v_lo:g}, {lead.v_hi:g}], |w| <= {lead.w_max:g})")
+            f"for a leader keeping its plan with v in [{lead.v_lo:g}, {lead.v_hi:g}], |w| <= {lead.w_max:g}; "
+            f"u^T changes by at most {dv:.3g} in v and {dw:.3g} in w from one step to the next{binding})")
 
 
 def cmd_run(args) -> int:
