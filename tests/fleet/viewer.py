@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import shutil
 import subprocess
+import tempfile
 import time
 import urllib.parse
 import urllib.request
@@ -33,15 +35,21 @@ class Browser:
     def __init__(self, devtools: int):
         self.devtools, self.process, self.ws = devtools, None, None
         self._ids = iter(range(1, 10**6))
+        self._profile = None
 
     def __enter__(self) -> "Browser":
         import websocket
 
+        # its profile and temporary files in a directory of its own, removed at the end (by default
+        # Chromium leaves a profile directory and a socket directory in /tmp at every start)
+        self._profile = tempfile.TemporaryDirectory(prefix="fleet-chromium-")
         self.process = subprocess.Popen([CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
                                          "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--window-size=1600,1000",
+                                         f"--user-data-dir={self._profile.name}",
                                          f"--remote-debugging-port={self.devtools}", "--remote-debugging-address=127.0.0.1",
                                          f"--remote-allow-origins=http://127.0.0.1:{self.devtools}", "about:blank"],
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                        env={**os.environ, "TMPDIR": self._profile.name})
         try:
             tabs = json.loads(_wait_http(f"http://127.0.0.1:{self.devtools}/json", 30))
             page = next(t for t in tabs if t["type"] == "page")
@@ -64,6 +72,8 @@ class Browser:
         if self.ws is not None:
             self.ws.close()
         _stop(self.process)
+        if self._profile is not None:
+            self._profile.cleanup()
 
     def screenshots(self, rrd: Path, out: Path, ports: tuple[int, int], *, ready, timeout: float = 90.0,
                     times: tuple[float, ...] = ()) -> list[Path]:
