@@ -99,11 +99,17 @@ def test_a_client_waits_for_a_router_that_starts_after_it_and_gives_up_on_none()
 
 
 SLEEPER = """
-import sys, threading, time
+import signal, sys, threading, time
 from protocol.lifecycle import Stop, install_stop_handlers
 install_stop_handlers(deadline=0.3)
 other = threading.Thread(target=time.sleep, args=(60,), daemon=True)
 other.start()
+
+def signal_other():  # on a line from the test: SIGTERM to `other` alone, as the kernel may pick it for a process's signal
+    sys.stdin.readline()
+    signal.pthread_kill(other.ident, signal.SIGTERM)
+
+threading.Thread(target=signal_other, daemon=True).start()
 print(threading.get_native_id(), other.native_id, flush=True)
 try:
     time.sleep(3600)  # one long wait, as the router's
@@ -112,7 +118,26 @@ except Stop:
 """
 
 
-TGKILL = {"x86_64": 234, "aarch64": 131, "riscv64": 131, "armv7l": 268}  # tgkill's syscall number per machine (no libc wrapper)
+TGKILL = {"x86_64": 234, "aarch64": 131, "riscv64": 131, "armv7l": 268}  # tgkill's syscall number per machine
+
+
+def _tgkill_call():
+    """libc's tgkill (glibc >= 2.30, any machine), else the raw syscall where its number is known
+    here, else None. Python itself has no tgkill (signal.pthread_kill signals this process's own
+    threads only)."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if hasattr(libc, "tgkill"):
+        return libc.tgkill
+    if platform.machine() in TGKILL:
+        return lambda pid, tid, sig: libc.syscall(TGKILL[platform.machine()], pid, tid, sig)
+    return None
+
+
+TGKILL_CALL = _tgkill_call()
+NO_TGKILL = (f"neither libc's tgkill (glibc >= 2.30) nor tgkill's syscall number for {platform.machine()} "
+             f"(known here: {', '.join(TGKILL)})")
 
 
 def tgkill(pid: int, tid: int, sig: int) -> None:
@@ -121,21 +146,19 @@ def tgkill(pid: int, tid: int, sig: int) -> None:
     import ctypes
     import os
 
-    if ctypes.CDLL(None, use_errno=True).syscall(TGKILL[platform.machine()], pid, tid, sig) != 0:
+    if TGKILL_CALL(pid, tid, sig) != 0:
         raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
 
 
 def test_a_stop_signal_taken_by_another_thread_still_stops_a_main_thread_in_a_long_wait():
     # Python runs handlers in the main thread only: without the relay the signal would wait for
     # the end of the sleep (3600 s), the hang at close seen once of a router over hosts.
-    if platform.machine() not in TGKILL:
-        pytest.skip(f"tgkill's syscall number is known here for {', '.join(TGKILL)}, not {platform.machine()}")
-    child = subprocess.Popen([sys.executable, "-c", SLEEPER], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    child = subprocess.Popen([sys.executable, "-c", SLEEPER], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
     try:
         main_tid, other_tid = map(int, child.stdout.readline().split())
         assert main_tid == child.pid and other_tid != child.pid
-        tgkill(child.pid, other_tid, signal.SIGTERM)
-        _, err = child.communicate(timeout=10)
+        _, err = child.communicate("go\n", timeout=10)  # the child signals its thread `other` itself (signal.pthread_kill)
         assert child.returncode == 130, (child.returncode, err)  # the handler ran, in the main thread
     finally:
         if child.poll() is None:
@@ -149,8 +172,8 @@ def test_a_router_stops_whichever_of_its_threads_the_signal_reaches():
     from launch.local.supervisor import free_port
     from protocol.lifecycle import STOP_EXIT_CODES
 
-    if platform.machine() not in TGKILL:
-        pytest.skip(f"tgkill's syscall number is known here for {', '.join(TGKILL)}, not {platform.machine()}")
+    if TGKILL_CALL is None:
+        pytest.skip(NO_TGKILL)
     router = subprocess.Popen([sys.executable, "-m", "launch.cli", "router", "--listen", f"tcp/127.0.0.1:{free_port()}"],
                               cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
