@@ -110,6 +110,12 @@ class Slots:
         S = self.params.neighbours
         return p[S * (4 + 2 * self.horizon):].reshape(self.params.obstacles, 3)
 
+    def robots(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (n, 2), required distances (n,)) of the robots that `fill` put in the slots of p."""
+        rows = self._neighbour_view(p)
+        used = rows[rows[:, 0] != PARKED]
+        return used[:, 0:2].copy(), used[:, -1].copy()
+
     def fill(self, position, neighbours: tuple[Neighbour, ...]) -> tuple[np.ndarray, int]:
         """(parameters, how many robots and obstacles are in them) for robot j at `position`."""
         p = self._empty.copy()

@@ -91,6 +91,7 @@ class MPCController:
         self._left_terminal = False
         self._before = None  # u(k-1), the rate limits' reference (None at k = 0)
         self._standing = None  # the robots in range as they stand at k (the one-step rule of _emergency)
+        self._stop = None  # braking over the horizon from u(k-1)
 
     def in_terminal_region(self, x_e) -> bool:
         r = self.params.terminal_radius
@@ -102,7 +103,10 @@ class MPCController:
         x_e = cartesian_error(q_i, q_j, self.setpoint.cartesian)
         self.last_mpc = None
         slots, near = self.slots.fill(q_j, obs.neighbours) if self.slots is not None else (None, 0)
-        self._standing = self._standing_required(obs.neighbours) if near else None
+        self._stop = self._stop_plan() if near else None  # braking from u(k-1), for this step's emergency rules
+        standing = self.slots.robots(slots) if near else None
+        # the one-step rule's robots as they stand: if there are any and braking stops this robot within the step
+        self._standing = standing if near and len(standing[0]) and self._stop[0, 0] == 0.0 else None
         decision = None
         if self.in_terminal_region(x_e):
             decision = self._terminal_step(q_i, q_j, leader_plan)
@@ -196,7 +200,7 @@ class MPCController:
         first = (used if chosen is None else chosen[0])[0]
         guard = self._guard(q_j, first)
         if guard < -self.INTRUSION:
-            stop = self._stop_plan()
+            stop = self._stop
             if self._guard(q_j, stop[0]) > guard:
                 cost, _, _, kept = self.ocp.evaluate(stop, p)
                 chosen, why = (stop, cost, kept), f"braking (its next step {-guard:.3g} inside a robot's distance where it stands)"
@@ -205,7 +209,7 @@ class MPCController:
     def _manoeuvres(self):
         """(name, plan) of the emergency manoeuvres, braking first."""
         bounds = self.params.bounds
-        stop = self._stop_plan()
+        stop = self._stop
         yield "braking", stop
         for w in (bounds.w_min, bounds.w_max):
             yield "braking", self._within_rates(np.column_stack([stop[:, 0], np.full(self.horizon, w)]))
@@ -221,20 +225,11 @@ class MPCController:
         """The smallest distance minus required distance at k+1 under u from the robots in range as
         they stand at k; inf with none in range, or where braking cannot stop this robot in a step
         (then no standing robot can be kept clear by it)."""
-        if self._standing is None or self._stop_plan()[0, 0] != 0.0:
+        if self._standing is None:
             return np.inf
         at, required = self._standing
         p = step_poses(np.asarray(q_j, dtype=np.float64)[None, :], np.asarray(u, dtype=np.float64)[None, :], self.dt)[0, :2]
         return float((np.hypot(*(at - p).T) - required).min())
-
-    def _standing_required(self, neighbours):
-        """(positions (n, 2), required distances (n,)) of the robots in the problem's slots as they
-        stand; None with none."""
-        used = neighbours[: self.params.avoid.neighbours]
-        if not used:
-            return None
-        return (np.array([n.pose[:2] for n in used]),
-                np.array([self.slots.radius + n.radius + self.params.avoid.margin for n in used]))
 
     def _within_rates(self, plan: np.ndarray) -> np.ndarray:
         """plan (H, 2) brought within the rate limits step by step from u(k-1); itself without them."""

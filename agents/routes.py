@@ -59,6 +59,12 @@ def planned_path(points, obstacles, clearance: float) -> np.ndarray:
     return np.array(path)
 
 
+def route_path(start, route, obstacles=()) -> np.ndarray:
+    """The path a waypoint root's target moves along (agents/waypoints.py: Route, VirtualTarget):
+    its start and the route's waypoints, planned round the obstacles when route.clearance > 0."""
+    return planned_path([tuple(map(float, start[:2])), *route.waypoints], obstacles, route.clearance)
+
+
 def _reachable(waypoints: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> list[np.ndarray]:
     goals = []
     for n, p in enumerate(waypoints):

@@ -26,7 +26,7 @@ import numpy as np
 from agents.dualmode import MPCController
 from agents.formation import SetPoint
 from agents.mpc import MPCParams
-from agents.routes import RouteError, planned_path
+from agents.routes import RouteError, route_path
 from agents.types import Decision, Observation
 
 
@@ -43,11 +43,10 @@ class VirtualTarget:
     the obstacles when route.clearance > 0."""
 
     def __init__(self, start, route: Route, dt: float, obstacles=()):
-        given = [tuple(map(float, start[:2])), *route.waypoints]
         try:
-            path = planned_path(given, obstacles, route.clearance)
+            path = route_path(start, route, obstacles)
         except RouteError:  # only from a start mid-run (a route change): the scenario's own start was checked at parse
-            path = given
+            path = [tuple(map(float, start[:2])), *route.waypoints]
         points = [tuple(map(float, path[0]))]
         for p in path[1:]:
             if math.dist(points[-1], p) > 0:

@@ -196,9 +196,9 @@ def cmd_check(args) -> int:
         if robot.route is not None and robot.route.clearance > 0 and scenario.obstacles:
             import numpy as np
 
-            from agents.routes import planned_path
+            from agents.routes import route_path
 
-            path = planned_path([robot.pose[:2], *robot.route.waypoints], scenario.obstacles, robot.route.clearance)
+            path = route_path(robot.pose, robot.route, scenario.obstacles)
             length = float(np.hypot(*np.diff(path, axis=0).T).sum())
             print(f"  robot {robot.id}: route planned round the obstacles, {robot.route.clearance:g} from their edges: "
                   f"{len(path)} points, {length:.1f} long ({' '.join(f'({x:.0f}, {y:.0f})' for x, y in path)})")

@@ -27,7 +27,7 @@ import dataclasses
 from typing import Any
 
 from agents.formation import Edge, FormationError, FormationGraph
-from agents.routes import RouteError, planned_path
+from agents.routes import RouteError, route_path
 from protocol.keys import NAME
 from protocol.scenario.fields import (
     ScenarioError,
@@ -101,7 +101,7 @@ def parse(raw: dict) -> Scenario:
     for r in robots:
         if r.route is not None and r.route.clearance > 0:
             try:
-                planned_path([r.pose[:2], *r.route.waypoints], scenario.obstacles, r.route.clearance)
+                route_path(r.pose, r.route, scenario.obstacles)
             except RouteError as error:
                 raise ScenarioError(f"robots.{r.id}.waypoints", f"{error} (safety.route_clearance {r.route.clearance:g}; 0 drives them as given)") from None
         if r.leader is not None and robot_by_id(robots, r.leader).spare:

@@ -159,8 +159,9 @@ def test_where_the_law_changes_its_input_less_than_the_rate_limit_the_limited_la
     for _ in range(10):
         u_i = np.vstack([rng.uniform(lead.v_lo, lead.v_hi, states.shape[1]), rng.uniform(-lead.w_max, lead.w_max, states.shape[1])])
         after, u = (np.array(a) for a in loop(x, u_i))
-        if before is not None:
-            assert np.all(np.abs(u[1] - before[1]) <= bounds.rates[1]), np.abs(u[1] - before[1]).max()
+        if before is not None:  # within what terminal_set reported (0.154; seen here: 0.137), so within the limit
+            assert np.all(np.abs(u[1] - before[1]) <= found.worst_change[1]), np.abs(u[1] - before[1]).max()
+            assert np.all(np.abs(u[1] - before[1]) <= bounds.rates[1])
         t = np.array(shape_residual(after, tracking.d, found.beta))
         assert np.max(np.sum(t * t, axis=0)) <= found.radius**2 * (1 + 1e-9)
         x, before = after, u

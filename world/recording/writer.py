@@ -60,7 +60,7 @@ import time
 import numpy as np
 import rerun as rr
 
-from agents.routes import planned_path
+from agents.routes import route_path
 from protocol.scenario import Scenario
 from protocol.scenario.model import SAFETY_RADIUS
 from world.model import fleet_rollout
@@ -182,7 +182,7 @@ class Recording:
                                                   colors=[(90, 90, 90)] * len(obstacles), line_radii=0.5 * self.unit,
                                                   labels=[f"obstacle {m}" for m in range(len(obstacles))]), static=True)
         rr.log("map/edges", rr.LineStrips2D.from_fields(colors=[(90, 90, 90)], radii=0.15 * self.unit), static=True)
-        routes = [(n, planned_path([r.pose[:2], *r.route.waypoints], obstacles, r.route.clearance))
+        routes = [(n, route_path(r.pose, r.route, obstacles))
                   for n, r in enumerate(self.scenario.robots) if r.route is not None]
         if routes:  # a waypoint root's path (planned round the obstacles, agents/routes.py), thin, in its colour
             rr.log("map/routes", rr.LineStrips2D([points for _, points in routes], colors=[self.colours[n] for n, _ in routes],
