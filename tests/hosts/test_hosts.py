@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.fleet.support import read_events, verify_recording
@@ -135,7 +136,13 @@ def test_a_cut_link_loses_its_robots_within_a_second_and_they_rejoin_when_it_ret
     for rid in ("2", "3", "4", "5"):  # everyone back in formation by the end
         error = summary["robots"][rid]["final_error"]
         assert abs(error["l"]) < 0.5 and abs(error["eta"]) < 0.05, (rid, error)
-    assert summary["robots"]["2"]["missing_telemetry"] == 0  # host A's robots never noticed
+    # host A's robots never noticed: no step of robot 2's without telemetry while host B was away (from robot 3's
+    # first missing step to its return). Outside it, a step every robot missed is the machine's own stall, not the cut:
+    # a fresh clone at 15 % steal had all five miss steps 133-134, 30 steps after the rejoin, with 70-100 ms stolen of 50
+    trace = np.load(fleet.run_dir / "trace.npz", allow_pickle=True)
+    missing = {str(rid): {k for k, row in enumerate(trace["modes"]) if str(row[n]) == "missing"} for n, rid in enumerate(trace["robot_ids"])}
+    away_steps = range(min(missing["3"]), summary["rejoined_robots"]["3"] + 1)
+    assert not missing["2"] & set(away_steps), (sorted(missing["2"]), away_steps)
     events = read_events(fleet.run_dir / "run.rrd")
     assert any(e.startswith("robot 3 lost: its liveliness token vanished") for e in events), events
     assert any(e.startswith("robot 3 back (instance B-") for e in events), events
