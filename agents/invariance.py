@@ -27,10 +27,16 @@ it transmitted, with v_i in `leader_v` and |w_i| <= `leader_w` ([tracking] keys;
 agents/tracking.py: TrackingParams.leader_motion); the sample's leader inputs are the four corners
 of that box, its centre and three draws inside it. Outside it (a leader turning harder, or
 re-planning) nothing is claimed, and the invariance constraints ([mpc] invariance_steps) are
-what remains. Rate limits ([limits] dv, dw) are not part of the check either; `input_change`
-reports how much the law's input changes from one step to the next on the sample, and where that
-is within them they do not bind in X_f. The appended input of step 2c is held near the MPC's
-last input and can leave X_f, which one invariance step covers (docs/paper.md).
+what remains.
+
+With rate limits ([limits] dv, dw; not in the paper) X_f must also meet
+  (d) |u^T(x+) - u^T(x)| within the rate limits for every x in X_f, the leader's inputs at k and
+      k+1 anywhere in the box above and within the same limits of each other (`input_change`),
+so that the limits never bind in X_f once the law's input is within them of the input before,
+and X_f is invariant under the rate-limited law as under the unlimited one. (d) joins (a) in the
+bisection: it too only gets harder as X_f grows. The MPC keeps its last input within the limits
+of the law's input at its end (agents/mpc.py: terminal_rates), so that step 2c's appended input
+is the law's own, and (9) alone serves Lemma 4.3 (docs/paper.md).
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ from world.buffered import compiled, remembered
 from world.model import unicycle_step
 
 SEARCH, VERIFY = (300, 150), (3000, 1500)  # (inside, on the boundary) per leader input
-BETAS = (0.25, 0.35, 0.5, 0.7, 1.0)
+BETAS = (0.25, 0.35, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 MARGIN = 0.9
 GRID_RATIO = 1.1
 SEED = 20251217
@@ -160,13 +166,24 @@ def _passes(margin: float, growth: float) -> bool:
     return margin >= 0.0 and growth <= 1.0 + 1e-9
 
 
+def _within(change: tuple[float, float], bounds: InputBounds) -> bool:
+    """(d): the law's largest change from one step to the next within the rate limits (always, without them)."""
+    return bounds.rates is None or bool(np.all(np.array(change) <= bounds.rates))
+
+
+def _inside(law, bounds: InputBounds, leader: LeaderMotion, beta: float, radius: float) -> bool:
+    """(a) and (d) on the search's sample."""
+    return (check(law, bounds, leader, beta, radius, SEARCH)[0] >= 0.0
+            and (bounds.rates is None or _within(input_change(law, bounds, leader, beta, radius, SEARCH), bounds)))
+
+
 def _radius(law, bounds: InputBounds, leader: LeaderMotion, beta: float) -> float | None:
     lo, hi = 1e-3 * law.d, 2.0 * law.d  # beyond hi the heading error passes 2 / beta rad
-    if check(law, bounds, leader, beta, lo, SEARCH)[0] < 0.0:
+    if not _inside(law, bounds, leader, beta, lo):
         return None
-    for _ in range(30):  # (a) by bisection
+    for _ in range(30):  # (a) and (d) by bisection
         mid = (lo * hi) ** 0.5
-        lo, hi = (mid, hi) if check(law, bounds, leader, beta, mid, SEARCH)[0] >= 0.0 else (lo, mid)
+        lo, hi = (mid, hi) if _inside(law, bounds, leader, beta, mid) else (lo, mid)
         if hi / lo < 1.01:
             break
     r = lo
@@ -185,9 +202,10 @@ def _largest(law, bounds: InputBounds, leader: LeaderMotion) -> TerminalSet:
     for beta in sorted(found, key=lambda b: -found[b] ** 3 / b):
         used = float(f"{found[beta] * MARGIN:.3g}")
         margin, growth, count = check(law, bounds, leader, beta, used)
-        if _passes(margin, growth):
+        change = input_change(law, bounds, leader, beta, used)
+        if _passes(margin, growth) and _within(change, bounds):
             return TerminalSet(radius=used, beta=beta, checked=count, worst_input_margin=margin, worst_growth=growth,
-                               leader=leader, d=law.d, worst_change=input_change(law, bounds, leader, beta, used))
+                               leader=leader, d=law.d, worst_change=change)
     return TerminalSet(radius=None, beta=None, checked=0, worst_input_margin=-np.inf, worst_growth=np.inf, leader=leader,
                        d=law.d)
 

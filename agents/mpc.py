@@ -22,6 +22,12 @@ the input sequence closest to reaching X_f, which the dual-mode controller repor
 
 With rate limits in U (bounds.dv, bounds.dw; not in the paper) the inputs are also kept within
 them of each other and of the input applied at k-1: linear constraints, exact in every QP.
+With params.terminal_rates the last input is also kept within them of the terminal law's input
+at x(k+H), (u^T(x(k+H)) - u(k+H-1)) scaled by r^2 / rate <= s on the terminal constraint's slack
+(so a violation by a whole rate weighs like an excess of r^2, and counts in the terminal excess):
+the candidate of Lemma 4.3, the plan shifted and u^T(x(k+H)) appended (step 2c), then meets the
+rate limits without holding u^T back, and with X_f's condition (d) (agents/invariance.py) so
+does every later step of the law in X_f.
 
 With params.avoid (collision avoidance, not in the paper; agents/avoidance.py) the problem also
 keeps j's predicted positions at k+1 .. k+H the required distance from each neighbour's path
@@ -46,7 +52,7 @@ from agents.avoidance import AvoidParams, Slots, gaps
 from agents.formation import SetPoint
 from agents.geometry import cartesian_error, ops
 from agents.sqp import GaussNewtonSQP
-from agents.terminal import terminal_closed_loop
+from agents.terminal import saturate, terminal_closed_loop
 from agents.types import InputBounds
 from world.buffered import Buffered, compiled
 from world.model import rollout
@@ -65,6 +71,8 @@ class MPCParams:
     invariance_steps: int = 0  # M: the terminal law's predicted closed loop stays in X_f for M steps after x(k+H)
     avoid: AvoidParams | None = None  # collision avoidance (agents/avoidance.py); None: the paper's problem
     terminal_shape: tuple[float, float] | None = None  # (d, beta) of the slot-tracking law's X_f (agents/invariance.py); None: the Q-ball
+    # with rate limits: u(k+H-1) within them of u^T(x(k+H)), so that step 2c's appended input is the law's own (module docstring)
+    terminal_rates: bool = False
 
 
 def switch_root(x_norm2, r: float, band: float):
@@ -145,6 +153,18 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
     return residuals, terminals, ca.horzcat(*errors), Q_j
 
 
+def appended_change(U, q_j, q_i, U_i, *, dt: float, law, bounds: InputBounds, law_setpoint):
+    """u^T(x(k+H)) - u(k+H-1) on symbols: the step from the plan's last input to the terminal law's
+    input (within U, the leader holding its last input) at the plan's end, what step 2c appends."""
+    H = U.shape[1]
+    Q_j, Q_i = rollout(dt, H)(q_j, U), rollout(dt, H)(q_i, U_i)
+    before_i = Q_i[:, H - 2] if H > 1 else q_i
+    before_j = Q_j[:, H - 2] if H > 1 else q_j
+    memory = law.memory_symbolic(before_i, before_j, U[:, H - 1], law_setpoint)
+    u, _ = law.symbolic(Q_i[:, H - 1], Q_j[:, H - 1], memory, U_i[:, H - 1], law_setpoint)
+    return saturate(u, bounds) - U[:, H - 1]
+
+
 def _largest(values):
     out = values[0]
     for v in values[1:]:
@@ -173,7 +193,13 @@ def _build(dt: float, params: MPCParams, law):
     J = sum(ca.sumsqr(r) for r in residuals)
     dual = params.terminal_radius is not None
     r2 = params.terminal_radius ** 2 if dual else 0.0
-    excess = _largest([ca.sumsqr(t) for t in terminals]) - r2 if dual else ca.SX(-1.0)  # no terminal constraint: always met
+    # the terminal constraints g <= 0: (9) (and the invariance steps'), then the appended input's rate limits
+    limits = [ca.sumsqr(t) - r2 for t in terminals]
+    if dual and law is not None and params.terminal_rates and rates is not None:
+        change = appended_change(U, q_j, q_i, U_i, dt=dt, law=law, bounds=params.bounds, law_setpoint=law_xy)
+        for c in (n for n in range(2) if np.isfinite(rates[n])):
+            limits += [(change[c] - rates[c]) * (r2 / rates[c]), (-change[c] - rates[c]) * (r2 / rates[c])]
+    excess = _largest(limits) if dual else ca.SX(-1.0)  # no terminal constraint: always met
     clear = gaps(Q_j, avoid, H, slots, rollout(dt, H)) if avoid else []
     clearance = ca.mmin(ca.vertcat(*clear)) if clear else ca.SX(np.inf)
     name = "ocp_avoid" if avoid else "ocp"
@@ -183,7 +209,7 @@ def _build(dt: float, params: MPCParams, law):
         s = ca.SX.sym("s")
         elastic.append(z.shape[0])
         z, lbz, ubz, cost, extra = ca.vertcat(z, s), [0.0], [np.inf], params.terminal_penalty * s, [s]
-        constraints += [(t, -r2 - s) for t in terminals]
+        constraints += [(t, -r2 - s) for t in terminals] + [(None, g - s) for g in limits[len(terminals):]]
     if avoid:  # one slack, in units of length, for every distance constraint
         a = ca.SX.sym("a")
         elastic.append(z.shape[0])
@@ -229,13 +255,14 @@ class FormationOCP:
     FEASIBILITY_TOL = 1e-6
 
     def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams, law=None):
-        """law: the terminal law whose closed loop the invariance constraints predict (needed
-        when params.invariance_steps > 0, ignored otherwise)."""
+        """law: the terminal law whose closed loop the invariance constraints predict and whose input
+        at x(k+H) the last input meets the rate limits of (needed when params.invariance_steps > 0
+        or params.terminal_rates, ignored otherwise)."""
         self.params = params
         self.setpoint = np.array(setpoint.cartesian, dtype=np.float64)
-        if params.invariance_steps > 0 and params.terminal_radius is not None:
+        if (params.invariance_steps > 0 or params.terminal_rates) and params.terminal_radius is not None:
             if law is None:
-                raise ValueError("invariance_steps > 0 needs the terminal law")
+                raise ValueError("invariance_steps > 0 and terminal_rates need the terminal law")
         else:
             law = None
         key = (dt, params, None if law is None else law.cache_key)

@@ -180,8 +180,10 @@ def cmd_check(args) -> int:
     for robot in scenario.robots:
         if robot.controller == "dual-mode":
             m = robot.mpc
-            print(f"  robot {robot.id}: {_terminal_set_line(robot, scenario.dt)}, terminal law {robot.terminal}, "
-                  f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H) (H = {m.horizon})")
+            kept = (f"its closed loop kept in X_f for {m.invariance_steps} steps after x(k+H)" if m.invariance_steps
+                    else "x(k+H) in X_f alone")
+            print(f"  robot {robot.id}: {_terminal_set_line(robot, scenario.dt)}, terminal law {robot.terminal}, {kept} (H = {m.horizon})"
+                  + (", u(k+H-1) within the rate limits of u^T(x(k+H))" if m.terminal_rates else ""))
         if (a := robot.avoid) is not None:
             from protocol.scenario.ranges import describe, escapes, top_speed
 

@@ -173,7 +173,9 @@ def _terminal_set(mpc: MPCParams, tracking: TrackingParams, setpoint: SetPoint, 
     if found.radius is None:
         raise ScenarioError(field, "no terminal set X_f is invariant under the tracking law with inputs "
                             "in U for this leader motion: narrow tracking.leader_v or leader_w, or lower tracking.k")
-    return dataclasses.replace(mpc, terminal_radius=found.radius, terminal_shape=found.shape)
+    # with rate limits X_f meets them too (agents/invariance.py (d)), and the MPC's last input meets them from the law's
+    return dataclasses.replace(mpc, terminal_radius=found.radius, terminal_shape=found.shape,
+                               terminal_rates=mpc.bounds.rates is not None)
 
 
 def _script(value: Any, field: str, limits: InputBounds | None) -> tuple[Segment, ...]:

@@ -14,12 +14,14 @@ CHAIN = str(scenario_path("paper-c-chain5"))
 
 
 def chain_trial(trial: int, invariance_steps: int | None, seed: int = 1, terminal: str = "robust",
-                rate_limits: bool = False) -> dict:
-    """One Monte Carlo trial of the chain, without the scenario's rate limits unless asked;
-    invariance_steps None keeps the scenario's."""
+                rate_limits: bool | tuple[float, float] = False) -> dict:
+    """One Monte Carlo trial of the chain, without the scenario's rate limits unless asked (True:
+    the scenario's; (dv, dw): these); invariance_steps None keeps the scenario's."""
     overrides = [f'defaults.mpc.terminal="{terminal}"']
     if not rate_limits:
         overrides += ["defaults.limits.dv=inf", "defaults.limits.dw=inf"]
+    elif rate_limits is not True:
+        overrides += [f"defaults.limits.dv={rate_limits[0]}", f"defaults.limits.dw={rate_limits[1]}"]
     if invariance_steps is not None:
         overrides.append(f"defaults.mpc.invariance_steps={invariance_steps}")
     raw = load_raw(CHAIN, overrides)
@@ -53,11 +55,15 @@ def test_the_invariance_constraints_repair_that_trial():
 
 
 def test_the_tracking_laws_computed_x_f_needs_no_invariance_constraints():
-    """The scenario's terminal law without the rate limit: X_f computed invariant under it
-    (agents/invariance.py), so (9) alone is enough and the same start decreases at every checked
-    step of robot 2. With the scenario's rate limits, one invariance step (its own setting)."""
+    """The scenario's terminal law: X_f computed invariant under it (agents/invariance.py), so (9)
+    alone is enough and the same start decreases at every checked step of robot 2; without the
+    rate limit, with the scenario's (dw = 0.15), and with tight ones (dv = 3, dw = 0.1), X_f then
+    within them too and the MPC's last input within them of the law's at x(k+H). (Trial 4 with the
+    tight limits failed (16) at one step while X_f ignored them and the law's appended input was
+    held back by them.)"""
     for robot in (chain_trial(1, invariance_steps=0, terminal="tracking")["2"],
-                  chain_trial(1, invariance_steps=None, terminal="tracking", rate_limits=True)["2"]):
+                  chain_trial(1, invariance_steps=0, terminal="tracking", rate_limits=True)["2"],
+                  chain_trial(4, invariance_steps=0, terminal="tracking", rate_limits=(3.0, 0.1))["2"]):
         assert robot["converged"]
         assert robot["lemma_checked"] >= 5
         assert robot["lemma_violations"] == 0, robot["lemma_failures"]

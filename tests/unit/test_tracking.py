@@ -139,19 +139,20 @@ def test_a_ten_robot_chain_does_not_amplify_its_roots_turns():
     assert max(final) < 0.5
 
 
-def test_where_the_law_changes_its_input_less_than_the_rate_limit_the_limited_law_keeps_x_f():
-    """terminal_set reports how much the law's input changes from one step to the next on X_f's
-    sample. Where that is within the rate limits, a follower in X_f whose last input was the law's
-    stays in X_f under the rate-limited law: checked here over ten steps from states the set was
-    not computed from, with the demo chain's law and a limit of 0.3 on w (the leader jumping about
-    its box, within that limit), and the limit never changes the law's input."""
-    chain = load(scenario_path("paper-c-chain5"), ["defaults.limits.dw=0.3"])
+def test_x_f_is_computed_within_the_rate_limits_and_the_limited_law_keeps_it():
+    """With rate limits, X_f is computed so that the law's input changes within them from one
+    step to the next on it (agents/invariance.py (d)), so a follower in X_f whose last input was the
+    law's stays in X_f under the rate-limited law: checked here over ten steps from states the set
+    was not computed from, with the demo chain's law and limit (0.15 on w; the leader jumping about
+    its box, within that limit), and the limit never changes the law's input. (The X_f computed
+    without (d), r = 2.58 at beta = 1, let the law change w by 0.154.)"""
+    chain = load(scenario_path("paper-c-chain5"))
     robot = chain.robot("2")
     tracking = SlotTrackingLaw(robot.tracking, robot.setpoint, dt=chain.dt)
     bounds = robot.mpc.bounds
     lead = robot.tracking.leader_motion(bounds)
     found = terminal_set(tracking, bounds, lead)
-    assert 0.0 < found.worst_change[1] <= 0.3, found.worst_change
+    assert 0.0 < found.worst_change[1] <= bounds.rates[1], found.worst_change
     rng = np.random.default_rng(SEED + 2)
     states = _states(tracking.d, found.beta, found.radius, (4000, 2000), rng)
     loop = _closed_loop(tracking, states.shape[1])
@@ -159,7 +160,7 @@ def test_where_the_law_changes_its_input_less_than_the_rate_limit_the_limited_la
     for _ in range(10):
         u_i = np.vstack([rng.uniform(lead.v_lo, lead.v_hi, states.shape[1]), rng.uniform(-lead.w_max, lead.w_max, states.shape[1])])
         after, u = (np.array(a) for a in loop(x, u_i))
-        if before is not None:  # within what terminal_set reported (0.154; seen here: 0.137), so within the limit
+        if before is not None:  # within what terminal_set reported (0.135), so within the limit
             assert np.all(np.abs(u[1] - before[1]) <= found.worst_change[1]), np.abs(u[1] - before[1]).max()
             assert np.all(np.abs(u[1] - before[1]) <= bounds.rates[1])
         t = np.array(shape_residual(after, tracking.d, found.beta))
