@@ -171,8 +171,10 @@ def _terminal_set(mpc: MPCParams, tracking: TrackingParams, setpoint: SetPoint, 
     law = SlotTrackingLaw(tracking, setpoint, dt=dt)
     found = terminal_set(law, mpc.bounds, tracking.leader_motion(mpc.bounds))
     if found.radius is None:
-        raise ScenarioError(field, "no terminal set X_f is invariant under the tracking law with inputs "
-                            "in U for this leader motion: narrow tracking.leader_v or leader_w, or lower tracking.k")
+        raise ScenarioError(field, "no terminal set X_f is invariant under the tracking law with inputs in U "
+                            + ("changing within limits.dv, dw " if mpc.bounds.rates is not None else "")
+                            + "for this leader motion: narrow tracking.leader_v or leader_w, or lower tracking.k"
+                            + (", or widen limits.dv, dw" if mpc.bounds.rates is not None else ""))
     # with rate limits X_f meets them too (agents/invariance.py (d)), and the MPC's last input meets them from the law's
     return dataclasses.replace(mpc, terminal_radius=found.radius, terminal_shape=found.shape,
                                terminal_rates=mpc.bounds.rates is not None)
