@@ -43,6 +43,7 @@ class AvoidParams:
     accept_short_range: bool = False  # run even where `range` is shorter than needed_range says (the risk taken knowingly)
     prioritised: bool = False  # avoid only the robots ranked before it and those that do not avoid (Scenario.ignored_by)
     first_plans: str = "scripts"  # how the others are predicted at k = 0: "scripts", "estimated" or "zeros" (agents/first_plans.py)
+    compatible: tuple[float, float] | None = None  # (dv, dw): u(k) within them of what the plan sent at k-1 promised, where a robot relies on it
     brake: bool = True  # the emergency manoeuvres: braking or escaping where a plan intrudes, braking before a robot as it stands (agents/dualmode.py)
 
 

@@ -113,7 +113,8 @@ class MPCController:
             if near:
                 decision = self._if_safe(decision, self.ocp.parameters(q_j, q_i, leader_plan, slots, self._before))
         if decision is None:
-            decision = self._mpc_step(q_i, q_j, leader_plan, slots, near)
+            promise = self._plan[0] if obs.relied_on and self._before is not None else None
+            decision = self._mpc_step(q_i, q_j, leader_plan, slots, near, promise)
         if self.terminal is not None:
             self._memory = self.terminal.memory_after(q_i, q_j, decision.u)
         self._plan = decision.plan
@@ -138,8 +139,8 @@ class MPCController:
             return "relaxed"
         return "active" if clearance < self.ACTIVE else "clear"
 
-    def _mpc_step(self, q_i, q_j, leader_plan, slots=None, near: int = 0) -> Decision:
-        p = self.ocp.parameters(q_j, q_i, leader_plan, slots, self._before)
+    def _mpc_step(self, q_i, q_j, leader_plan, slots=None, near: int = 0, promise=None) -> Decision:
+        p = self.ocp.parameters(q_j, q_i, leader_plan, slots, self._before, promise)
         tol = FormationOCP.FEASIBILITY_TOL
         bounds = self.params.bounds
         candidate = self._within_rates(bounds.clip(self._plan))

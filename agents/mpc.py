@@ -187,7 +187,9 @@ def _build(dt: float, params: MPCParams, law):
     slots = ca.SX.sym("slots", Slots.size_for(avoid, H) if avoid else 0)
     rates = params.bounds.rates
     prev = ca.SX.sym("prev", 0 if rates is None else 3)  # [u(k-1), 1 if there was one]
-    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy, slots, prev)
+    compatible = avoid.compatible if avoid else None
+    promise = ca.SX.sym("promise", 0 if compatible is None else 3)  # [u(k) as the plan sent at k-1 had it, 1 if it binds]
+    p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy, slots, prev, promise)
     residuals, terminals, X_e, Q_j = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
                                                 law_setpoint=law_xy)
     J = sum(ca.sumsqr(r) for r in residuals)
@@ -223,6 +225,11 @@ def _build(dt: float, params: MPCParams, law):
                 change = U[c, m] - before[c]
                 slack = free if m == 0 else 0.0
                 constraints += [(None, change - rates[c] - slack), (None, -change - rates[c] - slack)]
+    if compatible is not None:  # |u(k) - u_hat(k; k-1)| <= compatible where another robot relies on the plan sent (linear)
+        free = 1e9 * (1.0 - promise[2])
+        for c in (n for n in range(2) if np.isfinite(compatible[n])):
+            change = U[c, 0] - promise[c]
+            constraints += [(None, change - compatible[c] - free), (None, -change - compatible[c] - free)]
     lower, upper = np.tile(params.bounds.lower, H) / scale, np.tile(params.bounds.upper, H) / scale
     solver = GaussNewtonSQP(z=z, p=p, residuals=residuals + extra, linear_cost=cost, constraints=constraints,
                             lbz=np.r_[lower, lbz], ubz=np.r_[upper, ubz], max_iter=params.max_iter, elastic=tuple(elastic),
@@ -272,12 +279,13 @@ class FormationOCP:
         H = params.horizon
         self._slots = 0 if params.avoid is None else Slots.size_for(params.avoid, H)
         self._rates = params.bounds.rates is not None
-        self._p = np.zeros(6 + 2 * H + 4 + self._slots + (3 if self._rates else 0))
+        self._promise = params.avoid is not None and params.avoid.compatible is not None
+        self._p = np.zeros(6 + 2 * H + 4 + self._slots + (3 if self._rates else 0) + (3 if self._promise else 0))
         self._p[6 + 2 * H:8 + 2 * H] = self.setpoint
         if law is not None:
             self._p[8 + 2 * H:10 + 2 * H] = law.setpoint
 
-    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None) -> np.ndarray:
+    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None, promise=None) -> np.ndarray:
         """p = [q_j(k), q_i(k), u_hat_i(k .. k+H-1; k), F^d, the law's set point, avoidance
         slots (agents/avoidance.py: Slots.fill; empty without avoidance), and with rate limits
         [u(k-1), 1] (the input applied at the step before; [0, 0, 0] at the first)] (a new array)."""
@@ -287,9 +295,19 @@ class FormationOCP:
         p[6:6 + 2 * H] = np.ravel(leader_plan)
         if self._slots:
             p[10 + 2 * H:10 + 2 * H + self._slots] = slots
+        end = len(p) - (3 if self._promise else 0)
         if self._rates and before is not None:
-            p[-3:] = [before[0], before[1], 1.0]
+            p[end - 3:end] = [before[0], before[1], 1.0]
+        if self._promise and promise is not None:
+            p[end:] = [promise[0], promise[1], 1.0]
         return p
+
+    def split_avoidance(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(the avoidance slots of p, p without them and the promise: the parameters of the same
+        problem built without avoidance)."""
+        start = 10 + 2 * self.params.horizon
+        end = start + self._slots
+        return p[start:end], np.r_[p[:start], p[end:len(p) - (3 if self._promise else 0)]]
 
     def evaluate(self, plan: np.ndarray, p: np.ndarray) -> tuple[float, float, np.ndarray, float]:
         """(J_H, terminal excess, predicted errors (H, 3), clearance) of an input sequence (H, 2)."""

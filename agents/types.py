@@ -85,6 +85,7 @@ class Observation:
     leader_pose: np.ndarray | None = None
     leader_plan: np.ndarray | None = None
     neighbours: tuple = ()  # agents.avoidance.Neighbour: the robots in sensing range, nearest first (avoidance only)
+    relied_on: bool = False  # a robot of another formation that predicts this one by its sent plan is in range
 
 
 @dataclass(frozen=True)

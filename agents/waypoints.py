@@ -97,6 +97,7 @@ class WaypointController:
     def step(self, obs: Observation) -> Decision:
         target = self.target.pose()
         decision = self.mpc.step(Observation(k=obs.k, pose=obs.pose, leader_pose=target,
-                                             leader_plan=self.target.plan(self.horizon), neighbours=obs.neighbours))
+                                             leader_plan=self.target.plan(self.horizon), neighbours=obs.neighbours,
+                                             relied_on=obs.relied_on))
         self.target.advance(obs.pose)
         return decision

@@ -65,8 +65,8 @@ class OptiIpoptOCP:
         opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes"})
         self._opti, self._U = opti, U
 
-    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None):
-        return self._exact.parameters(q_j, q_i, leader_plan, slots, before)
+    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None, promise=None):
+        return self._exact.parameters(q_j, q_i, leader_plan, slots, before, promise)
 
     def evaluate(self, plan, p):
         return self._exact.evaluate(plan, p)
@@ -98,8 +98,8 @@ class Recording:
     def __init__(self, ocp, problems: list):
         self._ocp, self._problems = ocp, problems
 
-    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None):
-        return self._ocp.parameters(q_j, q_i, leader_plan, slots, before)
+    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None, promise=None):
+        return self._ocp.parameters(q_j, q_i, leader_plan, slots, before, promise)
 
     def evaluate(self, plan, p):
         return self._ocp.evaluate(plan, p)
@@ -290,12 +290,13 @@ def avoidance_cost(repeat: int) -> None:
         for robot in robots:
             empty = Slots(robot.mpc.avoid, robot.mpc.horizon, 0.0).fill((0.0, 0.0), ())[0]
             for p, guess in problems[robot.id]:
-                if np.array_equal(p[-len(empty):], empty):
+                slots, without = ours[robot.id].split_avoidance(p)
+                if np.array_equal(slots, empty):
                     continue  # nothing in range: the same problem as the plain one
                 count += 1
                 for _ in range(repeat):
                     t_avoid.append(ours[robot.id].solve(p=p, guess=guess).solve_ms)
-                    t_plain.append(plain[robot.id].solve(p=p[:-len(empty)], guess=guess).solve_ms)
+                    t_plain.append(plain[robot.id].solve(p=without, guess=guess).solve_ms)
         (pm, pp), (am, ap) = _stats(t_plain), _stats(t_avoid)
         print(f"{name:<22} {count:8d} {pm:9.3f} / {pp:7.3f} {am:12.3f} / {ap:7.3f} {am / pm:8.2f} / {ap / pp:.2f}")
 

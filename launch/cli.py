@@ -195,6 +195,9 @@ def cmd_check(args) -> int:
             print(f"  robot {robot.id}: avoids robots and obstacles within {a.range:g} (safety radius "
                   f"{robot.safety_radius:g}, margin {a.margin:g}; {needs}{'; short range accepted' if a.accept_short_range else ''}); "
                   f"gives way to (avoids the predicted paths of) {', '.join(ahead) or 'nobody'}, avoids the others as they stand")
+            if (relying := scenario.relying_on(robot.id)) and a.compatible is not None:
+                print(f"  robot {robot.id}: with {', '.join(sorted(relying))} in range (they avoid its predicted path), its input keeps "
+                      f"within {a.compatible[0]:g} in v and {a.compatible[1]:g} in w of the plan it sent")
         if robot.route is not None and robot.route.clearance > 0 and scenario.obstacles:
             import numpy as np
 

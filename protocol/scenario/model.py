@@ -265,6 +265,21 @@ class Scenario:
                 other for other in self._ranked[n + 1:] if self.robot(other).avoid is not None)
         return out
 
+    def relying_on(self, robot_id: str) -> frozenset[str]:
+        """The robots of other formations that avoid robot_id's predicted path (robot_id ranks before
+        them): they predict it by the plan it sent, one step old."""
+        return self._relying[robot_id]
+
+    @functools.cached_property
+    def _relying(self) -> dict[str, frozenset[str]]:
+        out = {r.id: set() for r in self.robots}
+        for r in self.robots:
+            if r.avoid is not None:
+                for ahead in self.gives_way_to(r.id):
+                    if self.root_of(ahead) != self.root_of(r.id):
+                        out[ahead].add(r.id)
+        return {rid: frozenset(v) for rid, v in out.items()}
+
     def depth(self, robot_id: str) -> int:
         """robot_id's depth in its formation: a root 0, its followers 1, ..."""
         leader = self.robot(robot_id).leader

@@ -114,7 +114,7 @@ def parse(raw: dict) -> Scenario:
         from protocol.scenario.changes import parse_changes
 
         scenario = dataclasses.replace(scenario, changes=parse_changes(raw["change"], scenario))
-    return scenario
+    return _without_idle_compatibility(scenario)
 
 
 def _faults(raw: Any, ids: set[str]) -> Faults:
@@ -225,3 +225,16 @@ def _recording(raw: Any) -> RecordingConfig:
 def robot_by_id(robots, rid: str) -> RobotConfig:
     return next(r for r in robots if r.id == rid)
 
+
+
+def _without_idle_compatibility(scenario: Scenario) -> Scenario:
+    """[safety] compatible left only where a robot of another formation avoids this one's predicted
+    path (Scenario.relying_on): elsewhere it could never bind, and its constraints would only cost
+    solve time."""
+    def pruned(r):
+        if r.avoid is None or r.avoid.compatible is None or scenario.relying_on(r.id):
+            return r
+        return dataclasses.replace(r, mpc=dataclasses.replace(r.mpc, avoid=dataclasses.replace(r.avoid, compatible=None)))
+
+    robots = tuple(pruned(r) for r in scenario.robots)
+    return scenario if robots == scenario.robots else dataclasses.replace(scenario, robots=robots)

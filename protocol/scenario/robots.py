@@ -45,7 +45,7 @@ ROBUST_KEYS = ("k1", "k2", "beta1", "boundary_layer", "v0")
 SBC_KEYS = ("k1", "k2", "d")
 TRACKING_KEYS = ("k", "d", "leader_v", "leader_w")
 SAFETY_KEYS = ("radius", "avoid", "range", "margin", "penalty", "accept_short_range", "prioritised", "first_plans", "route_clearance",
-               "brake")
+               "brake", "compatible")
 FIRST_PLANS = ("scripts", "estimated", "zeros")  # agents/first_plans.py
 SECTION_KEYS = {"limits": LIMITS_KEYS, "mpc": MPC_KEYS, "robust": ROBUST_KEYS, "sbc": SBC_KEYS, "tracking": TRACKING_KEYS, "safety": SAFETY_KEYS}
 ROBOT_KEYS = ("id", "pose", "controller", "leader", "setpoint", "polar_setpoint", "script", "waypoints", "speed", "gap",
@@ -230,7 +230,7 @@ def robot_config(raw: Any, index: int, defaults: dict, dt: float) -> RobotConfig
     safety, names = merged(defaults, table, "safety", where)
     radius, field = lookup(safety, names, "radius", f"{where}.safety", SAFETY_RADIUS)
     radius = positive(as_number(radius, field), field)
-    avoid = _avoid(safety, names, f"{where}.safety")
+    avoid = _avoid(safety, names, f"{where}.safety", limits)
     if avoid is not None and mpc is not None:  # only an MPC can avoid; the others are avoided
         mpc = dataclasses.replace(mpc, avoid=avoid)
     if route is not None:
@@ -298,7 +298,7 @@ def _script_or_route(table: dict, where: str, *, controller: str, leader: str | 
     return script, route
 
 
-def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | None:
+def _avoid(safety: dict, names: dict[str, str], field: str, limits: InputBounds | None = None) -> AvoidParams | None:
     on, name = lookup(safety, names, "avoid", field, False)
     if not isinstance(on, bool):
         raise ScenarioError(name, f"must be true or false, got {describe(on)}")
@@ -317,7 +317,17 @@ def _avoid(safety: dict, names: dict[str, str], field: str) -> AvoidParams | Non
     first_plans, first_name = lookup(safety, names, "first_plans", field, "scripts")
     if first_plans not in FIRST_PLANS:
         raise ScenarioError(first_name, f"must be one of {', '.join(map(repr, FIRST_PLANS))}, got {describe(first_plans)}")
-    return AvoidParams(range=reach, margin=margin, penalty=penalty, first_plans=first_plans, **flags)
+    compatible, compatible_name = lookup(safety, names, "compatible", field, None)
+    if compatible is None and limits is not None:  # a quarter of U's widths (docs/avoidance.md)
+        compatible = [(limits.v_max - limits.v_min) / 4.0, (limits.w_max - limits.w_min) / 4.0]
+    if compatible is False:  # off: a robot may depart from the plan it sent as far as U allows
+        compatible = None
+    elif compatible is not None:
+        compatible = as_vector(compatible, compatible_name, 2)
+        if any(not x > 0 for x in compatible):
+            raise ScenarioError(compatible_name, f"must be positive, got {list(compatible)}")
+        compatible = tuple(float(x) for x in compatible)
+    return AvoidParams(range=reach, margin=margin, penalty=penalty, first_plans=first_plans, compatible=compatible, **flags)
 
 
 def _route_clearance(safety: dict, names: dict[str, str], field: str, radius: float, avoid: AvoidParams | None) -> float:

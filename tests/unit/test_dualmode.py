@@ -47,8 +47,8 @@ class FailingOCP:
     def __init__(self, real, *, raises=False):
         self.real, self.raises = real, raises
 
-    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None):
-        return self.real.parameters(q_j, q_i, leader_plan, slots, before)
+    def parameters(self, q_j, q_i, leader_plan, slots=None, before=None, promise=None):
+        return self.real.parameters(q_j, q_i, leader_plan, slots, before, promise)
 
     def evaluate(self, plan, p):
         return self.real.evaluate(plan, p)

@@ -188,3 +188,32 @@ def test_a_robot_that_cannot_stop_brakes_while_turning_away_in_an_obtuse_crossin
     summary = build_summary(scenario, record, mode="in-process")
     assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
     assert turning
+
+
+def test_a_robot_others_rely_on_keeps_near_the_plan_it_sent_in_a_shallow_merge():
+    """crossing-formations' random encounter 56 (seed 1; 4 degrees, the chains nearly alongside):
+    b1-b3 avoid a3's predicted path, the plan a3 sent a step before. a3's MPC dropped its speed
+    from the 35.8 it had sent to 15, and b3, 12 behind and unable to go slower than 15, came 5.55
+    from it. With a3's input kept within a quarter of U's widths (8.75, 0.15) of the plan it sent
+    while they are in range ([safety] compatible, the default), no pair comes under the safety
+    distance, and every input of a3's MPC keeps within them of what a3 had sent."""
+    from launch.analysis.encounters import encounter
+
+    raw = load_raw(scenario_path("crossing-formations"))
+    scenario = parse(encounter(raw, angle=4.223265397293949, offset=-9.820149393581335, speed=32.95033431646461))
+    a3 = scenario.robot("a3")
+    assert a3.avoid.compatible == (8.75, 0.15) and scenario.relying_on("a3") == {"b1", "b2", "b3"}
+    sent, changes = {}, []
+
+    def inspect(k, controllers, decisions):
+        decision = decisions[[r.id for r in scenario.robots].index("a3")]
+        if k > 0 and decision.mode in ("mpc", "relaxed") and not decision.status.startswith(("braking", "escaping")):
+            changes.append(np.abs(decision.u - sent["a3"][0]))
+        sent["a3"] = decision.plan
+
+    summary = build_summary(scenario, run_in_process(scenario, inspect=inspect), mode="in-process")
+    assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
+    assert len(changes) >= 5 and np.all(np.max(changes, axis=0) <= np.array(a3.avoid.compatible) + 1e-6), np.max(changes, axis=0)
+    off = parse(encounter(load_raw(scenario_path("crossing-formations"), ["defaults.safety.compatible=false"]),
+                          angle=4.223265397293949, offset=-9.820149393581335, speed=32.95033431646461))
+    assert build_summary(off, run_in_process(off), mode="in-process")["unsafe_pairs"]  # the positive control
