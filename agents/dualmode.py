@@ -154,6 +154,8 @@ class MPCController:
             within = self._within_rates(result.plan)      # exactly, and the plan weighed is the plan applied
             cost, excess, _, clear = self.ocp.evaluate(within, p)
             result = dataclasses.replace(result, plan=within, cost=cost, terminal_excess=excess, clearance=clear)
+        if result.success and near and self._stalled(result):
+            result = self._restarted(result, p)
         intrudes = result.clearance < -self.INTRUSION
         if not result.success:
             used, cost, mode = candidate, cand_cost, "fallback"
@@ -206,6 +208,34 @@ class MPCController:
                 cost, _, _, kept = self.ocp.evaluate(stop, p)
                 chosen, why = (stop, cost, kept), f"braking (its next step {-guard:.3g} inside a robot's distance where it stands)"
         return None if chosen is None else (*chosen, why)
+
+    def _stalled(self, result) -> bool:
+        """Standing, and planning to stand, where U lets it (v_min <= 0)."""
+        bounds = self.params.bounds
+        still = 1e-3 * (bounds.v_max - bounds.v_min)
+        return (bounds.v_min <= 0.0 and self._before is not None and abs(self._before[0]) <= still
+                and (float(np.max(np.abs(result.plan[:, 0]))) <= still or result.clearance < -self.INTRUSION))
+
+    def _restarted(self, result, p):
+        """The solver's answer from guesses that turn on the spot at either bound of w for half the
+        horizon and then drive at a quarter of U's top speed, where one costs less than `result`
+        and intrudes no more: a robot standing before an obstacle it faces is at a local minimum of
+        the linearised problem (turning raises the heading error before driving can lower the rest)."""
+        bounds, H = self.params.bounds, self.horizon
+        best, spent = result, result.solve_ms
+        for w, turning in ((w, n) for n in range(1, H) for w in (bounds.w_min, bounds.w_max)):
+            guess = np.array([[0.0, w]] * turning + [[0.25 * bounds.v_max, 0.0]] * (H - turning))
+            other = self.ocp.solve(p=p, guess=self._within_rates(bounds.clip(guess)))
+            spent += other.solve_ms
+            if other.success and bounds.rates is not None:
+                within = self._within_rates(other.plan)
+                cost, excess, _, clear = self.ocp.evaluate(within, p)
+                other = dataclasses.replace(other, plan=within, cost=cost, terminal_excess=excess, clearance=clear)
+            clear_now, clear_before = other.clearance >= -self.INTRUSION, best.clearance >= -self.INTRUSION
+            if other.success and ((clear_now and not clear_before) or (clear_now == clear_before and other.cost < best.cost
+                                  and other.terminal_excess <= max(best.terminal_excess, FormationOCP.FEASIBILITY_TOL))):
+                best = dataclasses.replace(other, status=f"{other.status}; restarted turning")
+        return dataclasses.replace(best, solve_ms=spent)
 
     def _manoeuvres(self):
         """(name, plan) of the emergency manoeuvres, braking first."""

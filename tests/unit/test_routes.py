@@ -88,15 +88,19 @@ def test_route_clearance_defaults_to_twice_the_safety_radius_and_margin_with_avo
 
 def test_a_root_no_longer_stops_in_front_of_obstacles_across_its_route():
     """Random field 2 of `fleet encounters obstacle-field` (seed 1): two obstacles 7.7 apart at
-    the edges across the route. With the waypoints as given the root stops there at 12 s and the
-    chain with it; with the planned path every follower re-forms and no pair comes too close."""
+    the edges across the route. With the waypoints as given the root stopped there at 12 s and the
+    chain with it; restarted from turning guesses (agents/dualmode.py) it now stands for 3 steps at
+    11 s and gets round alone, and robot 2 is left standing 400 behind: the chain does not re-form either way. With the
+    planned path every follower re-forms and no pair comes too close."""
     field = [((193.97, -5.40), 10.95), ((347.92, 73.94), 11.09), ((259.99, 31.16), 11.54), ((362.54, 45.85), 9.86),
              ((261.30, 60.64), 10.30), ((120.40, -20.30), 10.61)]
     raw = load_raw(scenario_path("obstacle-field"))
     raw["obstacles"] = [{"center": list(c), "radius": r} for c, r in field]
     raw["defaults"]["safety"]["route_clearance"] = 0.0
-    _, given, _ = run_summarised(parse(raw))
-    assert np.hypot(*(given.poses[-1, 0, :2] - given.poses[75, 0, :2])) < 1.0  # the root stood from 15 s on
+    _, given, left = run_summarised(parse(raw))
+    behind = [rid for rid, robot in left["robots"].items()
+              if robot["leader"] is not None and math.hypot(robot["final_error"]["dx"], robot["final_error"]["dy"]) > 0.5]
+    assert "2" in behind, behind  # not re-formed
     del raw["defaults"]["safety"]["route_clearance"]
     _, planned, summary = run_summarised(parse(raw))
     assert summary["unsafe_pairs"] == []
@@ -217,3 +221,24 @@ def test_a_robot_others_rely_on_keeps_near_the_plan_it_sent_in_a_shallow_merge()
     off = parse(encounter(load_raw(scenario_path("crossing-formations"), ["defaults.safety.compatible=false"]),
                           angle=4.223265397293949, offset=-9.820149393581335, speed=32.95033431646461))
     assert build_summary(off, run_in_process(off), mode="in-process")["unsafe_pairs"]  # the positive control
+
+
+def test_a_root_standing_before_an_obstacle_it_faces_turns_away_and_the_chain_reforms():
+    """Random field 136 of `fleet encounters obstacle-field` (seed 1): the root came to stand
+    facing an obstacle from its required distance, its slot behind it, and the MPC's linearised
+    problem kept it there (turning raises the heading error before driving lowers the rest), the
+    chain behind it. Solved again from guesses that turn on the spot and then drive, it gets round,
+    and every follower re-forms with no pair too close."""
+    from launch.analysis.encounters import FieldDraw, obstacle_field
+
+    raw = load_raw(scenario_path("obstacle-field"))
+    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(137)[136]), FieldDraw()))
+    restarted = []
+    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: restarted.extend(
+        k for d in decisions if "restarted turning" in d.status))
+    summary = build_summary(scenario, record, mode="in-process")
+    assert restarted and summary["unsafe_pairs"] == []
+    for rid, robot in summary["robots"].items():
+        if robot["leader"] is not None:
+            err = robot["final_error"]
+            assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
