@@ -150,10 +150,7 @@ class MPCController:
             result = self.ocp.solve(p=p, guess=self._plan if bounds.rates is None else candidate)
         except (RuntimeError, ValueError, FloatingPointError) as error:  # CasADi reports failures as RuntimeError
             result = OCPResult(candidate, cand_cost, cand_excess, cand_clear, False, f"solver error: {error}", 0.0, 0)
-        if result.success and bounds.rates is not None:  # the QP's tolerance (~1e-6) on the rates taken off
-            within = self._within_rates(result.plan)      # exactly, and the plan weighed is the plan applied
-            cost, excess, _, clear = self.ocp.evaluate(within, p)
-            result = dataclasses.replace(result, plan=within, cost=cost, terminal_excess=excess, clearance=clear)
+        result = self._exact(result, p)
         if result.success and near and self._stalled(result):
             result = self._restarted(result, p)
         intrudes = result.clearance < -self.INTRUSION
@@ -209,28 +206,34 @@ class MPCController:
                 chosen, why = (stop, cost, kept), f"braking (its next step {-guard:.3g} inside a robot's distance where it stands)"
         return None if chosen is None else (*chosen, why)
 
+    def _exact(self, result, p):
+        """The solver's answer with the QP's tolerance (~1e-6) on the rate limits taken off exactly,
+        and weighed again: the plan weighed is the plan applied."""
+        if not result.success or self.params.bounds.rates is None:
+            return result
+        within = self._within_rates(result.plan)
+        cost, excess, _, clear = self.ocp.evaluate(within, p)
+        return dataclasses.replace(result, plan=within, cost=cost, terminal_excess=excess, clearance=clear)
+
     def _stalled(self, result) -> bool:
-        """Standing, and planning to stand, where U lets it (v_min <= 0)."""
+        """Standing where U lets it (v_min <= 0), with a plan that stands too or intrudes."""
         bounds = self.params.bounds
         still = 1e-3 * (bounds.v_max - bounds.v_min)
         return (bounds.v_min <= 0.0 and self._before is not None and abs(self._before[0]) <= still
                 and (float(np.max(np.abs(result.plan[:, 0]))) <= still or result.clearance < -self.INTRUSION))
 
     def _restarted(self, result, p):
-        """The solver's answer from guesses that turn on the spot at either bound of w for half the
-        horizon and then drive at a quarter of U's top speed, where one costs less than `result`
-        and intrudes no more: a robot standing before an obstacle it faces is at a local minimum of
-        the linearised problem (turning raises the heading error before driving can lower the rest)."""
+        """The solver's answers from guesses that turn on the spot at either bound of w for 1 to H-1
+        steps and then drive at a quarter of U's top speed: the first that keeps every distance where
+        the best so far does not, or else costs less (and meets the terminal constraint as well),
+        replaces `result`. A robot standing before an obstacle it faces is at a local minimum of the
+        linearised problem (turning raises the heading error before driving can lower the rest)."""
         bounds, H = self.params.bounds, self.horizon
         best, spent = result, result.solve_ms
         for w, turning in ((w, n) for n in range(1, H) for w in (bounds.w_min, bounds.w_max)):
             guess = np.array([[0.0, w]] * turning + [[0.25 * bounds.v_max, 0.0]] * (H - turning))
-            other = self.ocp.solve(p=p, guess=self._within_rates(bounds.clip(guess)))
+            other = self._exact(self.ocp.solve(p=p, guess=self._within_rates(bounds.clip(guess))), p)
             spent += other.solve_ms
-            if other.success and bounds.rates is not None:
-                within = self._within_rates(other.plan)
-                cost, excess, _, clear = self.ocp.evaluate(within, p)
-                other = dataclasses.replace(other, plan=within, cost=cost, terminal_excess=excess, clearance=clear)
             clear_now, clear_before = other.clearance >= -self.INTRUSION, best.clearance >= -self.INTRUSION
             if other.success and ((clear_now and not clear_before) or (clear_now == clear_before and other.cost < best.cost
                                   and other.terminal_excess <= max(best.terminal_excess, FormationOCP.FEASIBILITY_TOL))):

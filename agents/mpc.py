@@ -130,7 +130,10 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
     """The problem's pieces for inputs U (2 x H), on SX, MX or numbers: the stage residuals
     r_m (J_H = sum_m |r_m|^2), the terminal residuals (sqrt(Q) x_e(k+H), then sqrt(Q) x_e of
     the M = params.invariance_steps steps of the terminal law's closed loop after it, when
-    `law` is given), X_e (3 x H) and j's predicted poses Q_j (3 x H, k+1 .. k+H). setpoint: a SetPoint, or [dx^d, dy^d] (numbers or symbols);
+    `law` is given), X_e (3 x H), j's predicted poses Q_j (3 x H, k+1 .. k+H), and with `law` and
+    params.terminal_rates the step u^T(x(k+H)) - u(k+H-1) from the plan's last input to the law's
+    input (within U, the leader holding its last input) at the plan's end, what step 2c appends
+    (else None). setpoint: a SetPoint, or [dx^d, dy^d] (numbers or symbols);
     law_setpoint: the law's own set point (its `setpoint`, numbers or symbols)."""
     H = params.horizon
     xy = setpoint.cartesian if isinstance(setpoint, SetPoint) else setpoint
@@ -142,27 +145,18 @@ def formation_terms(U, q_j, q_i, U_i, *, dt: float, setpoint, params: MPCParams,
         errors.append(x_e)
         residuals.append(stage_residual(x_e, U[:, m], params))
     weighted = lambda x_e: ca.vertcat(*terminal_residual(x_e, params))  # noqa: E731
-    terminals = [weighted(errors[-1])]
-    if law is not None and params.invariance_steps > 0:
+    terminals, appended = [weighted(errors[-1])], None
+    if law is not None and (params.invariance_steps > 0 or params.terminal_rates):
         before_i = Q_i[:, H - 2] if H > 1 else q_i
         before_j = Q_j[:, H - 2] if H > 1 else q_j
-        for q_i_m, q_j_m in terminal_closed_loop(law, params.bounds, Q_i[:, H - 1], Q_j[:, H - 1],
-                                                 law.memory_symbolic(before_i, before_j, U[:, H - 1], law_setpoint),
+        memory = law.memory_symbolic(before_i, before_j, U[:, H - 1], law_setpoint)  # the law's at k+H
+        for q_i_m, q_j_m in terminal_closed_loop(law, params.bounds, Q_i[:, H - 1], Q_j[:, H - 1], memory,
                                                  U_i[:, H - 1], law_setpoint, params.invariance_steps, before=U[:, H - 1]):
             terminals.append(weighted(ca.vertcat(*cartesian_error(q_i_m, q_j_m, (xy[0], xy[1])))))
-    return residuals, terminals, ca.horzcat(*errors), Q_j
-
-
-def appended_change(U, q_j, q_i, U_i, *, dt: float, law, bounds: InputBounds, law_setpoint):
-    """u^T(x(k+H)) - u(k+H-1) on symbols: the step from the plan's last input to the terminal law's
-    input (within U, the leader holding its last input) at the plan's end, what step 2c appends."""
-    H = U.shape[1]
-    Q_j, Q_i = rollout(dt, H)(q_j, U), rollout(dt, H)(q_i, U_i)
-    before_i = Q_i[:, H - 2] if H > 1 else q_i
-    before_j = Q_j[:, H - 2] if H > 1 else q_j
-    memory = law.memory_symbolic(before_i, before_j, U[:, H - 1], law_setpoint)
-    u, _ = law.symbolic(Q_i[:, H - 1], Q_j[:, H - 1], memory, U_i[:, H - 1], law_setpoint)
-    return saturate(u, bounds) - U[:, H - 1]
+        if params.terminal_rates:
+            u, _ = law.symbolic(Q_i[:, H - 1], Q_j[:, H - 1], memory, U_i[:, H - 1], law_setpoint)
+            appended = saturate(u, params.bounds) - U[:, H - 1]
+    return residuals, terminals, ca.horzcat(*errors), Q_j, appended
 
 
 def _largest(values):
@@ -190,15 +184,14 @@ def _build(dt: float, params: MPCParams, law):
     compatible = avoid.compatible if avoid else None
     promise = ca.SX.sym("promise", 0 if compatible is None else 3)  # [u(k) as the plan sent at k-1 had it, 1 if it binds]
     p = ca.vertcat(q_j, q_i, ca.vec(U_i), xy, law_xy, slots, prev, promise)
-    residuals, terminals, X_e, Q_j = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
-                                                law_setpoint=law_xy)
+    residuals, terminals, X_e, Q_j, change = formation_terms(U, q_j, q_i, U_i, dt=dt, setpoint=xy, params=params, law=law,
+                                                        law_setpoint=law_xy)
     J = sum(ca.sumsqr(r) for r in residuals)
     dual = params.terminal_radius is not None
     r2 = params.terminal_radius ** 2 if dual else 0.0
     # the terminal constraints g <= 0: (9) (and the invariance steps'), then the appended input's rate limits
     limits = [ca.sumsqr(t) - r2 for t in terminals]
-    if dual and law is not None and params.terminal_rates and rates is not None:
-        change = appended_change(U, q_j, q_i, U_i, dt=dt, law=law, bounds=params.bounds, law_setpoint=law_xy)
+    if dual and change is not None and rates is not None:
         for c in (n for n in range(2) if np.isfinite(rates[n])):
             limits += [(change[c] - rates[c]) * (r2 / rates[c]), (-change[c] - rates[c]) * (r2 / rates[c])]
     excess = _largest(limits) if dual else ca.SX(-1.0)  # no terminal constraint: always met

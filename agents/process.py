@@ -448,9 +448,8 @@ class Agent:
             time.sleep(self.stalls.pop(k))  # test double: a control loop that hangs inside a step
         q_j = np.array(pose.pose)
         started = time.perf_counter()
-        relying = self.scenario.relying_on(self.robot_id) if self.avoid else ()
-        relied = bool(relying) and bool(in_range(pose.pose, {n: q for n, q in pose.measured.items() if n in relying}, self.avoid.range))
-        obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan, neighbours=near, relied_on=relied)
+        obs = Observation(k=k, pose=q_j, leader_pose=leader_pose, leader_plan=leader_plan, neighbours=near,
+                          relied_on=self.scenario.relied_on(self.robot_id, pose.pose, pose.measured))
         decision = self.controller.step(obs)
         step_ms = (time.perf_counter() - started) * 1e3
         self.controller_s += step_ms * 1e-3

@@ -52,7 +52,7 @@ class OptiIpoptOCP:
         U, s = opti.variable(2, H), opti.variable()
         self._q_j, self._q_i, self._U_i = opti.parameter(3), opti.parameter(3), opti.parameter(2, H)
         self._law_xy = opti.parameter(2)
-        residuals, terminals, _, _ = formation_terms(U, self._q_j, self._q_i, self._U_i, dt=dt, setpoint=setpoint, params=params,
+        residuals, terminals, *_ = formation_terms(U, self._q_j, self._q_i, self._U_i, dt=dt, setpoint=setpoint, params=params,
                                                   law=law, law_setpoint=self._law_xy)
         J = sum(ca.sumsqr(r) for r in residuals)
         opti.minimize(J + params.terminal_penalty * s + s ** 2)

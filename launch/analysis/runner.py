@@ -66,20 +66,11 @@ def observe(scenario: Scenario, robot_id: str, k: int, poses: dict, plans: dict)
     """Robot robot_id's observation at step k, from step-k poses and the plans sent at k-1."""
     leader = scenario.graph.leader_of(robot_id)
     near = neighbours(scenario, robot_id, k, poses, plans)
-    relied = relied_on(scenario, robot_id, poses)
+    relied = scenario.relied_on(robot_id, poses[robot_id], poses)
     if leader is None:
         return Observation(k=k, pose=poses[robot_id], neighbours=near, relied_on=relied)
     return Observation(k=k, pose=poses[robot_id], leader_pose=poses[leader], leader_plan=sent_plan(scenario, leader, k, plans),
                        neighbours=near, relied_on=relied)
-
-
-def relied_on(scenario: Scenario, robot_id: str, poses: dict) -> bool:
-    """Whether a robot of another formation that avoids robot_id's predicted path is within robot_id's range."""
-    avoid = scenario.robot(robot_id).avoid
-    relying = scenario.relying_on(robot_id)
-    if avoid is None or not relying:
-        return False
-    return bool(in_range(poses[robot_id], {n: poses[n] for n in relying}, avoid.range))
 
 
 def sent_plan(scenario: Scenario, robot_id: str, k: int, plans: dict):

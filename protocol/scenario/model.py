@@ -7,7 +7,7 @@ import functools
 import math
 from dataclasses import dataclass, field
 
-from agents.avoidance import AvoidParams
+from agents.avoidance import AvoidParams, in_range
 from agents.formation import FormationGraph, SetPoint
 from agents.mpc import MPCParams
 from agents.robust import RobustParams
@@ -269,6 +269,14 @@ class Scenario:
         """The robots of other formations that avoid robot_id's predicted path (robot_id ranks before
         them): they predict it by the plan it sent, one step old."""
         return self._relying[robot_id]
+
+    def relied_on(self, robot_id: str, position, poses: dict) -> bool:
+        """Whether one of `relying_on(robot_id)` is within robot_id's sensing range of `position`
+        (poses: id -> pose of the robots measured; the in-process runner and the agent alike)."""
+        avoid, relying = self.robot(robot_id).avoid, self._relying[robot_id]
+        if avoid is None or not relying:
+            return False
+        return bool(in_range(position, {n: q for n, q in poses.items() if n in relying}, avoid.range))
 
     @functools.cached_property
     def _relying(self) -> dict[str, frozenset[str]]:
