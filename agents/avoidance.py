@@ -30,6 +30,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from world.model import step_poses
+
 PARKED = 1e6  # where an empty slot's robot or obstacle sits: its constraint cannot bind
 
 
@@ -83,6 +85,25 @@ def fitted(plan: np.ndarray, horizon: int) -> np.ndarray:
     if len(plan) >= horizon:
         return plan[:horizon]
     return np.vstack([plan, np.repeat(plan[-1:], horizon - len(plan), axis=0)])
+
+
+def by_approach(pose, plan: np.ndarray, neighbours: tuple[Neighbour, ...], dt: float) -> tuple[Neighbour, ...]:
+    """The neighbours ordered by how near their predicted paths (pose rolled out under the plan,
+    `fitted` to j's) come to j's own (from `pose` under `plan`) at k .. k+H: the smallest
+    distance over the horizon less their safety radius, ties by id. Where more robots are in
+    range than the problem has slots, the ones j is heading for take them, not the nearest now
+    (crossing encounter 116, seed 1: with four slots filled nearest first, the last of a chain
+    crossing at 88 degrees planned between the other chain's second and third robots while the
+    third, 28 away, had no slot, and came 5.54 from the second)."""
+    horizon = len(plan)
+    poses = np.array([pose] + [n.pose for n in neighbours], dtype=np.float64)
+    inputs = np.stack([np.asarray(plan, dtype=np.float64)] + [fitted(n.plan, horizon) for n in neighbours])
+    nearest = np.hypot(*(poses[1:, :2] - poses[0, :2]).T)
+    for m in range(horizon):  # all of them at once, on the plant's own step (world/model.py)
+        poses = step_poses(poses, inputs[:, m], dt)
+        nearest = np.minimum(nearest, np.hypot(*(poses[1:, :2] - poses[0, :2]).T))
+    order = sorted(range(len(neighbours)), key=lambda i: (float(nearest[i]) - neighbours[i].radius, neighbours[i].id))
+    return tuple(neighbours[i] for i in order)
 
 
 class Slots:

@@ -29,7 +29,13 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
 - The terminal laws know nothing of collisions. In X_f the terminal input is applied only if the
   sequence it predicts (u^T(k), then the 2b rollout) keeps every distance; otherwise the robot
   leaves terminal mode for this step and solves (7) with the constraints (status says so).
-- The warm start is kept only if it keeps every distance too.
+- The warm start is kept only if it keeps every distance too; and where the solver's plan
+  intrudes and the warm start (the plan sent, shifted) does not, the warm start is applied even
+  if it misses X_f (mode "relaxed"): a clear plan is never traded for one that intrudes.
+- A robot others avoid by its plan (Scenario.relying_on) leaves terminal mode for the step where
+  the terminal input is farther than avoid.compatible from what its plan sent had for it.
+- Where more robots are in range than the problem has slots, the ones whose predicted paths come
+  nearest its own (its plan sent, rolled out) take them (agents/avoidance.py: by_approach).
 - Emergency manoeuvres (avoid.brake, default on; docs/avoidance.md):
   - When the plan chosen still intrudes, the best of braking (the speed in U nearest 0, straight
     on or turning hard either way) and U's top speed (the same three ways) is applied instead, where it keeps
@@ -53,7 +59,7 @@ import dataclasses
 
 import numpy as np
 
-from agents.avoidance import Slots
+from agents.avoidance import Slots, by_approach
 from agents.formation import SetPoint
 from agents.geometry import cartesian_error
 from agents.mpc import FormationOCP, MPCParams, OCPResult, terminal_measure
@@ -88,7 +94,7 @@ class MPCController:
         self._memory = None if terminal_law is None else terminal_law.initial_memory()
         self.last_mpc: dict | None = None  # what the last MPC step weighed (for Lemma 4.3's diagnosis)
         self.slots = None if params.avoid is None else Slots(params.avoid, params.horizon, radius, obstacles)
-        self._left_terminal = False
+        self._left_terminal = None  # why this step left terminal mode, if it did
         self._before = None  # u(k-1), the rate limits' reference (None at k = 0)
         self._standing = None  # the robots in range as they stand at k (the one-step rule of _emergency)
         self._stop = None  # braking over the horizon from u(k-1)
@@ -102,18 +108,21 @@ class MPCController:
         leader_plan = obs.leader_plan[: self.horizon]
         x_e = cartesian_error(q_i, q_j, self.setpoint.cartesian)
         self.last_mpc = None
-        slots, near = self.slots.fill(q_j, obs.neighbours) if self.slots is not None else (None, 0)
+        neighbours = obs.neighbours
+        if self.slots is not None and len(neighbours) > self.params.avoid.neighbours:  # the ones it heads for take the slots
+            neighbours = by_approach(q_j, self._plan, neighbours, self.dt)
+        slots, near = self.slots.fill(q_j, neighbours) if self.slots is not None else (None, 0)
         self._stop = self._stop_plan() if near else None  # braking from u(k-1), for this step's emergency rules
         standing = self.slots.robots(slots) if near else None
         # the one-step rule's robots as they stand: if there are any and braking stops this robot within the step
         self._standing = standing if near and len(standing[0]) and self._stop[0, 0] == 0.0 else None
         decision = None
+        promise = self._plan[0] if obs.relied_on and self._before is not None else None
         if self.in_terminal_region(x_e):
             decision = self._terminal_step(q_i, q_j, leader_plan)
             if near:
-                decision = self._if_safe(decision, self.ocp.parameters(q_j, q_i, leader_plan, slots, self._before))
+                decision = self._if_safe(decision, self.ocp.parameters(q_j, q_i, leader_plan, slots, self._before), promise)
         if decision is None:
-            promise = self._plan[0] if obs.relied_on and self._before is not None else None
             decision = self._mpc_step(q_i, q_j, leader_plan, slots, near, promise)
         if self.terminal is not None:
             self._memory = self.terminal.memory_after(q_i, q_j, decision.u)
@@ -126,11 +135,17 @@ class MPCController:
         plan = self.terminal.rollout(q_i, q_j, u, leader_plan)
         return Decision(u=u, plan=plan, mode="terminal", status=status)
 
-    def _if_safe(self, decision: Decision, p) -> Decision | None:
-        """The terminal decision, if the sequence it predicts keeps every distance, else None."""
+    def _if_safe(self, decision: Decision, p, promise=None) -> Decision | None:
+        """The terminal decision, if the sequence it predicts keeps every distance and, where others
+        rely on the plan sent (promise: its input for this step), its input is within
+        avoid.compatible of it; else None."""
         clearance = self.ocp.evaluate(np.vstack([decision.u, decision.plan[:-1]]), p)[3]
         if clearance < 0 or self._guard(p[0:3], decision.u) < -self.INTRUSION:
-            self._left_terminal = True
+            self._left_terminal = "terminal input unsafe"
+            return None
+        compatible = self.params.avoid.compatible
+        if promise is not None and compatible is not None and np.any(np.abs(decision.u - promise) > np.asarray(compatible)):
+            self._left_terminal = "terminal input far from the plan sent"
             return None
         return dataclasses.replace(decision, avoid=self._avoid_word(clearance), clearance=clearance)
 
@@ -158,13 +173,15 @@ class MPCController:
             used, cost, mode = candidate, cand_cost, "fallback"
         elif cand_ok and (result.terminal_excess > tol or intrudes or cand_cost < result.cost):
             used, cost, mode = candidate, cand_cost, "mpc"
+        elif intrudes and cand_clear >= -self.INTRUSION and np.isfinite(cand_cost):  # out of X_f's reach, but it keeps every distance
+            used, cost, mode = candidate, cand_cost, "relaxed"
         elif result.terminal_excess > tol:
             used, cost, mode = result.plan, result.cost, "relaxed"
         else:
             used, cost, mode = result.plan, result.cost, "mpc"
         status = result.status if used is result.plan else f"{result.status}; kept warm start"
         if self._left_terminal:
-            status, self._left_terminal = f"left X_f (terminal input unsafe); {status}", False
+            status, self._left_terminal = f"left X_f ({self._left_terminal}); {status}", None
         self.last_mpc = {"candidate": candidate, "candidate_cost": cand_cost, "candidate_excess": cand_excess,
                          "candidate_errors": cand_errors,
                          "used_excess": cand_excess if used is candidate else result.terminal_excess}

@@ -32,7 +32,10 @@ does every later step of the law in X_f.
 With params.avoid (collision avoidance, not in the paper; agents/avoidance.py) the problem also
 keeps j's predicted positions at k+1 .. k+H the required distance from each neighbour's path
 and obstacle in its slots, every such constraint softened by one more slack a (in units of
-length): cost + avoid.penalty a + a^2, the same exact-penalty argument as above.
+length): cost + avoid.penalty a + a^2, the same exact-penalty argument as above. The SQP holds
+both slacks at 0 and frees them one at a time, the terminal constraint's first, only when a QP
+turns out infeasible (agents/sqp.py): a follower far from X_f then keeps its distance constraints
+hard instead of weighing them against a tracking cost that can outweigh any fixed penalty.
 
 Solver: the Gauss-Newton SQP of agents/sqp.py (convex QPs with daqp), built once on an SX
 graph and compiled to machine code. `formation_terms` is generic over SX/MX so the benchmark builds the very same problem

@@ -51,15 +51,21 @@ class GaussNewtonSQP:
     REGULARISATION = 1e-8  # on the Hessian's diagonal: flat directions (lambda = 0) stay bounded
     FEASIBILITY = 1e-9  # constraint violation accepted at convergence
     HARD_TOL = 1e-6  # relative: a linearised constraint this far violated means the hard QP is infeasible
+    # daqp's primal feasibility tolerance. Its default (1e-6) holds where daqp works, on the constraints
+    # transformed by the Hessian's factor; with the regularised flat directions (condition ~3e11) a
+    # QP that daqp called optimal broke its own linear constraint by 0.067 in input units (crossing
+    # encounter 56, seed 1: |u(k) - u_hat(k; k-1)| <= 8.75 came out 8.82). At 1e-9 it holds to 1e-13.
+    QP_PRIMAL_TOL = 1e-9
 
     def __init__(self, *, z, p, residuals, linear_cost, constraints=(), lbz, ubz, max_iter: int, rtol: float = 1e-6,
                  elastic: tuple[int, ...] = (), name: str = "sqp"):
         """residuals: SX vectors r_m; constraints: pairs (r_c, a_c) as above, or (None, g_c).
 
-        elastic: indices of the slack variables in z that relax the constraints. They are held at
-        their lower bounds (hard constraints, well-conditioned QPs) until a QP turns out
-        infeasible; then they are freed up to their upper bounds for the rest of the solve
-        (elastic mode).
+        elastic: indices of the slack variables in z that relax the constraints, in the order they
+        are given up. They are held at their lower bounds (hard constraints, well-conditioned
+        QPs); each time a QP turns out infeasible the next one is freed up to its upper bound for
+        the rest of the solve (elastic mode), one at a time: a slack that is not needed stays at
+        0, and the constraints it relaxes stay hard in every QP.
         name: prefix of the compiled functions (identical problems share them)."""
         n, m = z.shape[0], len(constraints)
         r_all = ca.vertcat(*residuals)
@@ -85,7 +91,8 @@ class GaussNewtonSQP:
         self._linearise = Buffered(compiled(linearise))
         self._fg = Buffered(compiled(fg))
         f_out, grad, hess_out, jac_g, minus_g, lower, upper = self._linearise.out
-        qp = ca.conic("sqp_qp", "daqp", {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)}, {"error_on_fail": False})
+        qp = ca.conic("sqp_qp", "daqp", {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity.dense(m, n)},
+                      {"error_on_fail": False, "daqp": {"primal_tol": self.QP_PRIMAL_TOL}})
         lba = np.full(m, -np.inf)
         self._qp = Buffered(qp, {0: hess_out, 1: grad, 2: jac_g, 3: lba, 4: minus_g, 5: lower, 6: upper})
         x_qp, lam_a = self._qp.out[0], self._qp.out[2]
@@ -131,9 +138,8 @@ class GaussNewtonSQP:
         lin_args[1][:] = p
         lin_args[3][:] = self.lbz
         lin_args[4][:] = self.ubz
-        hard = len(self.elastic) > 0
-        if hard:
-            lin_args[4][self.elastic] = self.lbz[self.elastic]
+        held = list(self.elastic)  # the slacks still held at their lower bounds, in the order they are freed
+        lin_args[4][held] = self.lbz[held]
         z = lin_args[0]
         z[:] = np.minimum(np.maximum(np.asarray(z0, dtype=np.float64), lin_args[3]), lin_args[4])
         mu = lin_args[2]
@@ -148,9 +154,9 @@ class GaussNewtonSQP:
             if not math.isfinite(finite[0]):
                 status = "qp_failed"
                 break
-            if hard and hard_excess[0] > 0:
-                hard = False  # the hard QP is infeasible: free the slack and linearise again
-                lin_args[4][self.elastic] = self.ubz[self.elastic]
+            if held and hard_excess[0] > 0:
+                freed = held.pop(0)  # the QP is infeasible with the slacks held: free the next and linearise again
+                lin_args[4][freed] = self.ubz[freed]
                 continue
             np.maximum(lam_a, 0.0, out=mu)
             if violation[0] <= self.FEASIBILITY and predicted[0] <= self.rtol * (1.0 + abs(f_out[0])):

@@ -266,8 +266,10 @@ class Scenario:
         return out
 
     def relying_on(self, robot_id: str) -> frozenset[str]:
-        """The robots of other formations that avoid robot_id's predicted path (robot_id ranks before
-        them): they predict it by the plan it sent, one step old."""
+        """The robots that avoid robot_id's predicted path (robot_id ranks before them), of its own
+        formation or another: they predict it by the plan it sent, one step old. Its own
+        formation's count as much as the others' (random obstacle fields, seed 2, field 69: robot
+        3 sent a plan that stood and drove at 32, and robot 5, planning round it, came 2.19 from it)."""
         return self._relying[robot_id]
 
     def relied_on(self, robot_id: str, position, poses: dict) -> bool:
@@ -284,8 +286,7 @@ class Scenario:
         for r in self.robots:
             if r.avoid is not None:
                 for ahead in self.gives_way_to(r.id):
-                    if self.root_of(ahead) != self.root_of(r.id):
-                        out[ahead].add(r.id)
+                    out[ahead].add(r.id)
         return {rid: frozenset(v) for rid, v in out.items()}
 
     def depth(self, robot_id: str) -> int:

@@ -228,9 +228,9 @@ def robot_by_id(robots, rid: str) -> RobotConfig:
 
 
 def _without_idle_compatibility(scenario: Scenario) -> Scenario:
-    """[safety] compatible left only where a robot of another formation avoids this one's predicted
-    path (Scenario.relying_on): elsewhere it could never bind, and its constraints would only cost
-    solve time."""
+    """[safety] compatible left only where another robot avoids this one's predicted path
+    (Scenario.relying_on): elsewhere (the last robot in rank) it could never bind, and its
+    constraints would only cost solve time."""
     def pruned(r):
         if r.avoid is None or r.avoid.compatible is None or scenario.relying_on(r.id):
             return r

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from agents.avoidance import AvoidParams, Neighbour, Slots, in_range
+from agents.avoidance import AvoidParams, Neighbour, Slots, by_approach, in_range
 from agents.formation import SetPoint
 from agents.mpc import FormationOCP, MPCParams
 from agents.types import InputBounds
@@ -29,6 +29,17 @@ OFF = ("defaults.safety.avoid=false",)
 def test_in_range_is_nearest_first_with_ties_by_id():
     others = {"b": (3.0, 4.0, 0.0), "a": (0.0, 5.0, 0.0), "c": (1.0, 1.0, 0.0), "far": (100.0, 0.0, 0.0), "me": (0.0, 0.0, 0.0)}
     assert in_range((0.0, 0.0), others, 5.0, exclude="me") == ["c", "a", "b"]
+
+
+def test_where_slots_are_short_the_robots_heading_for_this_one_take_them_not_the_nearest_now():
+    """j stands at the origin; "away" is nearest and drives off, "toward" is farther and comes at
+    j, "across" passes 8 in front of j's path (j drives at 10 along x), "far" stays far."""
+    plan = np.array([[10.0, 0.0]] * 5)
+    others = (Neighbour("away", np.array([6.0, -6.0, -math.pi / 2]), np.array([[30.0, 0.0]] * 5), 3.0),
+              Neighbour("toward", np.array([30.0, 0.0, math.pi]), np.array([[20.0, 0.0]] * 5), 3.0),
+              Neighbour("across", np.array([8.0, -20.0, math.pi / 2]), np.array([[20.0, 0.0]] * 5), 3.0),
+              Neighbour("far", np.array([40.0, 30.0, 0.0]), np.zeros((5, 2)), 3.0))
+    assert [n.id for n in by_approach(np.zeros(3), plan, others, 0.2)] == ["toward", "across", "away", "far"]
 
 
 def test_the_constraint_is_the_distance_minus_the_radii_and_margin_and_empty_slots_never_bind():

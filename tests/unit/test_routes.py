@@ -88,22 +88,19 @@ def test_route_clearance_defaults_to_twice_the_safety_radius_and_margin_with_avo
 
 def test_a_root_no_longer_stops_in_front_of_obstacles_across_its_route():
     """Random field 2 of `fleet encounters obstacle-field` (seed 1): two obstacles 7.7 apart at
-    the edges across the route. With the waypoints as given the root stopped there at 12 s and the
-    chain with it; restarted from turning guesses (agents/dualmode.py) it now stands for 3 steps at
-    11 s and gets round alone, and robot 2 is left standing 400 behind: the chain does not re-form either way. With the
-    planned path every follower re-forms and no pair comes too close."""
+    the edges across the route. With the waypoints as given the root stops there at 11 s (5 steps
+    standing; the chain was once left 400 behind, now it catches up). With the planned path the
+    root never stands, every follower re-forms and no pair comes too close."""
     field = [((193.97, -5.40), 10.95), ((347.92, 73.94), 11.09), ((259.99, 31.16), 11.54), ((362.54, 45.85), 9.86),
              ((261.30, 60.64), 10.30), ((120.40, -20.30), 10.61)]
     raw = load_raw(scenario_path("obstacle-field"))
     raw["obstacles"] = [{"center": list(c), "radius": r} for c, r in field]
     raw["defaults"]["safety"]["route_clearance"] = 0.0
-    _, given, left = run_summarised(parse(raw))
-    behind = [rid for rid, robot in left["robots"].items()
-              if robot["leader"] is not None and math.hypot(robot["final_error"]["dx"], robot["final_error"]["dy"]) > 0.5]
-    assert "2" in behind, behind  # not re-formed
+    given = run_summarised(parse(raw))[1]
+    assert (given.inputs[:, 0, 0] < 1e-3).sum() > 0  # the root stands before the gap
     del raw["defaults"]["safety"]["route_clearance"]
     _, planned, summary = run_summarised(parse(raw))
-    assert summary["unsafe_pairs"] == []
+    assert (planned.inputs[:, 0, 0] < 1e-3).sum() == 0 and summary["unsafe_pairs"] == []
     for rid, robot in summary["robots"].items():
         if robot["leader"] is not None:
             err = robot["final_error"]
@@ -113,9 +110,9 @@ def test_a_root_no_longer_stops_in_front_of_obstacles_across_its_route():
 
 def test_a_follower_whose_plan_intrudes_brakes_instead_of_driving_into_the_robot_ahead():
     """Random field 106 (seed 1): robot 4 stops among the obstacles; robot 5's solved plan
-    predicts an intrusion and drives on at 50. Without braking it came 0.99 from robot 4 and
-    robots came under an obstacle's safety distance; braking (the default) keeps every pair and
-    obstacle at its distance, and the steps it braked say so."""
+    predicts an intrusion and drives on at 50. Without braking it comes 4.74 from robot 4 (safety
+    distance 6; 0.99 before the solver's slacks were freed one at a time, agents/sqp.py); braking
+    (the default) keeps every pair and obstacle at its distance, and the steps it braked say so."""
     field = [((449.4026541793745, 52.958937110431705), 9.45114649753738), ((198.86606392272327, 22.4671190577714), 8.895488386952108),
              ((415.6289926109365, 59.954046843358626), 13.94335725280015), ((381.9304443172227, 49.92550413720719), 13.014863277512326),
              ((127.88494198420925, 8.584254322570503), 9.470485239931413), ((118.07581445434627, -21.99173821077838), 14.584406082744277)]
@@ -124,7 +121,7 @@ def test_a_follower_whose_plan_intrudes_brakes_instead_of_driving_into_the_robot
     raw["obstacles"] = [{"center": list(c), "radius": r} for c, r in field]
     raw["defaults"]["safety"]["brake"] = False
     _, _, driven = run_summarised(parse(raw))
-    assert driven["unsafe_pairs"] and driven["unsafe_pairs"][0]["min_distance"] < 3.0, driven["unsafe_pairs"]
+    assert driven["unsafe_pairs"] and driven["unsafe_pairs"][0]["between"] == ["robot 4", "robot 5"], driven["unsafe_pairs"]
     del raw["defaults"]["safety"]["brake"]
     scenario = parse(raw)
     braked = []
@@ -200,44 +197,78 @@ def test_a_robot_others_rely_on_keeps_near_the_plan_it_sent_in_a_shallow_merge()
     from the 35.8 it had sent to 15, and b3, 12 behind and unable to go slower than 15, came 5.55
     from it. With a3's input kept within a quarter of U's widths (8.75, 0.15) of the plan it sent
     while they are in range ([safety] compatible, the default), no pair comes under the safety
-    distance, and every input of a3's MPC keeps within them of what a3 had sent."""
+    distance, and every input of a robot relied on (its MPC's and its terminal law's) keeps within
+    them of what it had sent, up to the QP's tolerance (agents/sqp.py: QP_PRIMAL_TOL)."""
     from launch.analysis.encounters import encounter
 
     raw = load_raw(scenario_path("crossing-formations"))
     scenario = parse(encounter(raw, angle=4.223265397293949, offset=-9.820149393581335, speed=32.95033431646461))
     a3 = scenario.robot("a3")
     assert a3.avoid.compatible == (8.75, 0.15) and scenario.relying_on("a3") == {"b1", "b2", "b3"}
-    sent, changes = {}, []
-
-    def inspect(k, controllers, decisions):
-        decision = decisions[[r.id for r in scenario.robots].index("a3")]
-        if k > 0 and decision.mode in ("mpc", "relaxed") and not decision.status.startswith(("braking", "escaping")):
-            changes.append(np.abs(decision.u - sent["a3"][0]))
-        sent["a3"] = decision.plan
-
-    summary = build_summary(scenario, run_in_process(scenario, inspect=inspect), mode="in-process")
+    ids = [r.id for r in scenario.robots]
+    steps = []
+    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: steps.append(decisions))
+    summary = build_summary(scenario, record, mode="in-process")
     assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
-    assert len(changes) >= 5 and np.all(np.max(changes, axis=0) <= np.array(a3.avoid.compatible) + 1e-6), np.max(changes, axis=0)
+    changes = {}  # every robot relied on, every step but the emergency manoeuvres, terminal mode included
+    for k in range(1, len(steps)):
+        poses = {rid: record.poses[k, n] for n, rid in enumerate(ids)}
+        for n, rid in enumerate(ids):
+            decision = steps[k][n]
+            if scenario.relied_on(rid, poses[rid], poses) and "braking" not in decision.status and "escaping" not in decision.status:
+                changes.setdefault(rid, []).append(np.abs(decision.u - steps[k - 1][n].plan[0]))
+    assert len(changes["a3"]) >= 5
+    for rid, seen in changes.items():  # a2's step 6 came out 8.82 with daqp's default tolerance; its step 7 (terminal) 15.4
+        assert np.all(np.max(seen, axis=0) <= np.array(a3.avoid.compatible) + 1e-6), (rid, np.max(seen, axis=0))
     off = parse(encounter(load_raw(scenario_path("crossing-formations"), ["defaults.safety.compatible=false"]),
                           angle=4.223265397293949, offset=-9.820149393581335, speed=32.95033431646461))
     assert build_summary(off, run_in_process(off), mode="in-process")["unsafe_pairs"]  # the positive control
 
 
-def test_a_root_standing_before_an_obstacle_it_faces_turns_away_and_the_chain_reforms():
-    """Random field 136 of `fleet encounters obstacle-field` (seed 1): the root came to stand
-    facing an obstacle from its required distance, its slot behind it, and the MPC's linearised
-    problem kept it there (turning raises the heading error before driving lowers the rest), the
-    chain behind it. Solved again from guesses that turn on the spot and then drive, it gets round,
-    and every follower re-forms with no pair too close."""
+def test_a_robot_standing_before_an_obstacle_turns_away_and_the_chain_reforms(monkeypatch):
+    """Random field 93 of `fleet encounters obstacle-field` (seed 1): robot 3 came to stand before
+    an obstacle at its required distance, its slot beyond, and the MPC's linearised problem kept it
+    there (turning raises the heading error before driving lowers the rest), the chain behind it.
+    Solved again from guesses that turn on the spot and then drive (once, at step 90), it gets round,
+    and every follower re-forms with no pair too close; without the restarts robots 3-5 never do."""
+    from agents.dualmode import MPCController
     from launch.analysis.encounters import FieldDraw, obstacle_field
 
     raw = load_raw(scenario_path("obstacle-field"))
-    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(137)[136]), FieldDraw()))
+    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(94)[93]), FieldDraw()))
     restarted = []
     record = run_in_process(scenario, inspect=lambda k, controllers, decisions: restarted.extend(
         k for d in decisions if "restarted turning" in d.status))
     summary = build_summary(scenario, record, mode="in-process")
     assert restarted and summary["unsafe_pairs"] == []
+    for rid, robot in summary["robots"].items():
+        if robot["leader"] is not None:
+            err = robot["final_error"]
+            assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
+    with monkeypatch.context() as patched:
+        patched.setattr(MPCController, "_stalled", lambda self, result: False)
+        stuck = build_summary(scenario, run_in_process(scenario), mode="in-process")
+    err = stuck["robots"]["3"]["final_error"]
+    assert math.hypot(err["dx"], err["dy"]) > 0.5, err
+
+
+def test_a_follower_far_behind_goes_round_an_obstacle_instead_of_standing_before_it():
+    """Random field 151 of `fleet encounters obstacle-field` (seed 1): robot 2, hundreds behind its
+    slot, stood before an obstacle for good, its solved plan intruding by 15.5 each step and braked.
+    The terminal constraint was out of reach, and its slack was freed together with the distance
+    constraints', whose penalty (1e5 per unit) the tracking cost outweighed. Freed one at a time
+    (agents/sqp.py), the distance constraints stay hard, and where the solver's plan still intrudes
+    the plan sent is kept if it does not (agents/dualmode.py): every follower re-forms, no pair
+    too close."""
+    from launch.analysis.encounters import FieldDraw, obstacle_field
+
+    raw = load_raw(scenario_path("obstacle-field"))
+    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(152)[151]), FieldDraw()))
+    kept = []
+    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: kept.extend(
+        k for d in decisions if d.mode == "relaxed" and "kept warm start" in d.status))
+    summary = build_summary(scenario, record, mode="in-process")
+    assert kept and summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
     for rid, robot in summary["robots"].items():
         if robot["leader"] is not None:
             err = robot["final_error"]
