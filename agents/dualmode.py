@@ -224,7 +224,7 @@ class MPCController:
         return None if chosen is None else (*chosen, why)
 
     def _exact(self, result, p):
-        """The solver's answer with the QP's tolerance (~1e-6) on the rate limits taken off exactly,
+        """The solver's answer with the QP's tolerance (agents/sqp.py) on the rate limits taken off exactly,
         and weighed again: the plan weighed is the plan applied."""
         if not result.success or self.params.bounds.rates is None:
             return result
