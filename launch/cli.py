@@ -496,7 +496,10 @@ def cmd_encounters(args) -> int:
     summary = encounter_table(results)
     print(f"pairs under the safety distance: {summary['unsafe_trials']} of {summary['trials']} trials "
           f"(besides {summary['unsafe_at_start']} drawn that close at the start); formations not re-formed: "
-          f"{summary['not_reformed']}; smallest distance / safety distance {summary['smallest_ratio']:.3f}"
+          f"{summary['not_reformed']} ({summary['not_reformed_standing']} with a follower standing for good)"
+          + (f"; the others re-formed at {summary['reformed_at_median']:.1f} s (median), {summary['reformed_by']:.1f} s at the latest"
+             if summary["reformed_by"] is not None else "")
+          + f"; smallest distance / safety distance {summary['smallest_ratio']:.3f}"
           + (f"; unsafe at angles {summary['unsafe_angles']}" if summary["unsafe_angles"] else "")
           + (f"; {summary['no_route']} fields left no way through (not run)" if summary["no_route"] else ""))
     (out / "encounters.json").write_text(json.dumps({"scenario": scenario.name, "trials": args.trials, "seed": args.seed,

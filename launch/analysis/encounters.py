@@ -12,7 +12,10 @@ root much faster, encounter or not: at 34-42, 92 of 92 trials left b2 and b3 2.5
 with avoidance off too). Per trial: the
 smallest distance between any two robots against their safety distance, the steps under it,
 and whether each chain re-formed (every follower's final error within the chain criteria of
-paper-c: |dx|, |dy| <= 0.5, |dtheta| <= 0.05). Trial t's generator is the t-th child of
+paper-c: |dx|, |dy| <= 0.5, |dtheta| <= 0.05); when it did (`reformed_at`: the time from which
+every follower stays within them to the end), and of the followers that did not, those that
+stand (`standing`: that drove less than their safety radius over the last STANDING_S seconds,
+held for good, against those still on their way). Trial t's generator is the t-th child of
 SeedSequence(seed): results do not depend on the workers.
 
 An obstacle-field kind of scenario (one waypoint root, obstacles) gets random obstacle fields
@@ -33,9 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from launch.analysis.montecarlo import run_trials
+from agents.geometry import cartesian_error
+from launch.analysis.montecarlo import CHAIN_CRITERIA, run_trials
 from launch.analysis.runner import run_in_process
-from launch.analysis.summary import robot_summary, separation
+from launch.analysis.summary import separation
 from protocol.scenario import ScenarioError, parse
 
 
@@ -46,6 +50,7 @@ class EncounterDraw:
     speeds: tuple[float, float] | None = None  # b's root speed; None: its shipped speed +-10% (within U)
 
 
+STANDING_S = 5.0  # a follower not re-formed that drove less than its safety radius in this long at the end stands
 FIELD_FROM, FIELD_UNTIL = 0.15, 0.65  # the share of the route's length obstacles are drawn along (the shipped field's)
 
 
@@ -141,12 +146,8 @@ def run_encounter(tables: dict) -> dict:
                     for other, d in per_robot[rid]["min_distance"].items() if other.startswith("robot "))
                 for rid in robots)
     closest = min(((d, rid, other) for rid in robots for other, d in per_robot[rid]["min_distance"].items() if other.startswith("robot ")))
-    reformed = {}
-    for robot in scenario.robots:
-        if robot.leader is None:
-            continue
-        err = robot_summary(scenario, record, robot.id)["final_error"]
-        reformed[robot.id] = bool(abs(err["dx"]) <= 0.5 and abs(err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05)
+    within = {robot.id: reformed_steps(scenario, record, robot.id) for robot in scenario.robots if robot.leader is not None}
+    reformed = {rid: bool(ok[-1]) for rid, ok in within.items()}
     xy = record.poses[0, :, :2]
     start = min(float(np.hypot(*(xy[m] - xy[n]))) - scenario.robots[m].safety_radius - scenario.robots[n].safety_radius
                 for m in range(len(robots)) for n in range(m))
@@ -157,7 +158,33 @@ def run_encounter(tables: dict) -> dict:
             "unsafe_at_start": start < 0.0,
             "unsafe_pairs": len(unsafe), "unsafe_steps": sum(p["steps_unsafe"] for p in unsafe),
             "unsafe_with": sorted({p["between"][1].split(" ", 1)[0] for p in unsafe}),  # "robot", "obstacle"
-            "reformed": all(reformed.values()), "not_reformed": sorted(r for r, ok in reformed.items() if not ok)}
+            "reformed": all(reformed.values()), "not_reformed": sorted(r for r, ok in reformed.items() if not ok),
+            "reformed_at": reformed_at(within, scenario.dt),
+            "standing": sorted(r for r, ok in reformed.items() if not ok and standing_at_end(scenario, record, r))}
+
+
+def reformed_steps(scenario, record, robot_id: str) -> np.ndarray:
+    """(K+1,) booleans: the follower within CHAIN_CRITERIA of its slot at each step."""
+    robot = scenario.robot(robot_id)
+    i, j = record.robot_ids.index(robot.leader), record.robot_ids.index(robot_id)
+    errors = np.array([cartesian_error(q_i, q_j, robot.setpoint.cartesian) for q_i, q_j in zip(record.poses[:, i], record.poses[:, j])])
+    return np.all(np.abs(errors) <= np.array(CHAIN_CRITERIA), axis=1)
+
+
+def reformed_at(within: dict[str, np.ndarray], dt: float) -> float | None:
+    """The time from which every follower stays within the criteria to the end; None if one is not at the end."""
+    together = np.all(np.array(list(within.values())), axis=0) if within else np.ones(1, bool)
+    if not together[-1]:
+        return None
+    outside = np.flatnonzero(~together)
+    return float((outside[-1] + 1 if len(outside) else 0) * dt)
+
+
+def standing_at_end(scenario, record, robot_id: str) -> bool:
+    """Whether the robot drove less than its safety radius over the last STANDING_S seconds."""
+    j = record.robot_ids.index(robot_id)
+    tail = record.poses[-(int(round(STANDING_S / scenario.dt)) + 1):, j, :2]
+    return float(np.hypot(*np.diff(tail, axis=0).T).sum()) < scenario.robot(robot_id).safety_radius
 
 
 def _one(job: tuple) -> dict:
@@ -186,10 +213,17 @@ def encounter_table(results: list[dict]) -> dict:
     unsafe = [r for r in results if r["unsafe_pairs"] and not r["unsafe_at_start"]]
     return {"trials": len(results), "no_route": blocked, "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results),
             "not_reformed": sum(not r["reformed"] for r in results),
+            "not_reformed_standing": sum(bool(r["standing"]) for r in results),  # of those, with a follower held for good
+            "reformed_at_median": _median([r["reformed_at"] for r in results if r["reformed_at"] is not None]),
+            "reformed_by": max((r["reformed_at"] for r in results if r["reformed_at"] is not None), default=None),
             "smallest_ratio": min(r["min_ratio"] for r in results),
             "unsafe_angles": sorted(round(r["angle"], 1) for r in unsafe if "angle" in r),
             "unsafe_with_obstacles": sum("obstacle" in r["unsafe_with"] for r in unsafe),
             "unsafe_trial_ids": [r["trial"] for r in unsafe]}
+
+
+def _median(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
 
 
 def encounter_picture(results: list[dict], path: Path, title: str, safety: float) -> None:

@@ -124,6 +124,9 @@ def run_trial(raw: dict) -> dict:
     return summarise_trial(scenario, record, captured)
 
 
+CHAIN_CRITERIA = (0.5, 0.5, 0.05)  # |dx|, |dy|, |dtheta| of a converged (re-formed) follower at the end: paper-c's
+
+
 def summarise_trial(scenario, record, captured) -> dict:
     robots = {}
     apart, _ = separation(scenario, record)
@@ -133,8 +136,9 @@ def summarise_trial(scenario, record, captured) -> dict:
             continue
         summary = robot_summary(scenario, record, robot.id)
         err = summary["final_error"]
-        converged = (summary["first_terminal_step"] is not None and abs(err["dx"]) <= 0.5 and abs(err["dy"]) <= 0.5
-                     and abs(err["dtheta"]) <= 0.05 and not summary["input_bound_violations"]
+        converged = (summary["first_terminal_step"] is not None and abs(err["dx"]) <= CHAIN_CRITERIA[0]
+                     and abs(err["dy"]) <= CHAIN_CRITERIA[1] and abs(err["dtheta"]) <= CHAIN_CRITERIA[2]
+                     and not summary["input_bound_violations"]
                      and not summary["input_rate_violations"] and summary["mode_steps"].get("fallback", 0) == 0)
         steps = diagnosed_steps(scenario, record, robot.id, captured.get(robot.id, {}))
         # as the summary's Lemma check: a step where a distance constraint bound at k or k+1 is not the paper's problem

@@ -142,6 +142,32 @@ def test_an_encounter_at_90_degrees_is_the_shipped_crossing():
         assert after["pose"] == pytest.approx(before["pose"], abs=1e-9), before["id"]
 
 
+def test_an_encounter_says_when_its_chain_re_formed_and_which_followers_stand_for_good():
+    """The shipped obstacle field re-forms and stays so from some time on; the same record with
+    robot 4 held for the last 5 s away from its slot (and robot 5 following it) reports both not
+    re-formed, and the one held, not robot 5 still driving, as standing."""
+    import copy
+
+    from launch.analysis.encounters import STANDING_S, reformed_at, reformed_steps, standing_at_end
+
+    scenario, record, _ = reference_run("obstacle-field")
+    followers = [r.id for r in scenario.robots if r.leader is not None]
+    within = {rid: reformed_steps(scenario, record, rid) for rid in followers}
+    at = reformed_at(within, scenario.dt)
+    assert all(ok[-1] for ok in within.values()) and 0.0 < at < scenario.duration
+    k = int(round(at / scenario.dt))
+    assert all(ok[k:].all() for ok in within.values()) and not all(ok[k - 1] for ok in within.values())
+    assert not any(standing_at_end(scenario, record, rid) for rid in followers)
+
+    held = copy.deepcopy(record)
+    j = record.robot_ids.index("4")
+    last = int(round(STANDING_S / scenario.dt))
+    held.poses[-last - 1:, j] = held.poses[-last - 1, j] + np.array([0.0, 30.0, 0.0])  # 30 off its slot, standing
+    within = {rid: reformed_steps(scenario, held, rid) for rid in followers}
+    assert not within["4"][-1] and not within["5"][-1] and reformed_at(within, scenario.dt) is None
+    assert standing_at_end(scenario, held, "4") and not standing_at_end(scenario, held, "5")
+
+
 def _first_plans(name: str, value: str, *extra: str):
     from agents.first_plans import predicted
 
