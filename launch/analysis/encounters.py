@@ -211,19 +211,16 @@ def encounter_table(results: list[dict]) -> dict:
     blocked = sum("no_route" in r for r in results)
     results = [r for r in results if "no_route" not in r]
     unsafe = [r for r in results if r["unsafe_pairs"] and not r["unsafe_at_start"]]
+    times = [r["reformed_at"] for r in results if r["reformed_at"] is not None]
     return {"trials": len(results), "no_route": blocked, "unsafe_trials": len(unsafe), "unsafe_at_start": sum(r["unsafe_at_start"] for r in results),
             "not_reformed": sum(not r["reformed"] for r in results),
             "not_reformed_standing": sum(bool(r["standing"]) for r in results),  # of those, with a follower held for good
-            "reformed_at_median": _median([r["reformed_at"] for r in results if r["reformed_at"] is not None]),
-            "reformed_by": max((r["reformed_at"] for r in results if r["reformed_at"] is not None), default=None),
+            "reformed_at_median": float(np.median(times)) if times else None,
+            "reformed_by": max(times, default=None),
             "smallest_ratio": min(r["min_ratio"] for r in results),
             "unsafe_angles": sorted(round(r["angle"], 1) for r in unsafe if "angle" in r),
             "unsafe_with_obstacles": sum("obstacle" in r["unsafe_with"] for r in unsafe),
             "unsafe_trial_ids": [r["trial"] for r in unsafe]}
-
-
-def _median(values: list[float]) -> float | None:
-    return float(np.median(values)) if values else None
 
 
 def encounter_picture(results: list[dict], path: Path, title: str, safety: float) -> None:
