@@ -489,7 +489,7 @@ def cmd_encounters(args) -> int:
     else:
         draw = FieldDraw() if args.offset is None else FieldDraw(lateral=args.offset)
         print(f"{scenario.name}: {args.trials} random obstacle fields ({len(scenario.obstacles)} obstacles within {draw.lateral:g} "
-              f"of the route), seed {args.seed}, {workers} workers")
+              f"of the route, each run as long after its target arrives as the scenario), seed {args.seed}, {workers} workers")
     started = time.perf_counter()
     results = run_encounters(raw, trials=args.trials, seed=args.seed, draw=draw, workers=workers,
                              progress=lambda done, total: _progress(done, total, "encounter"))

@@ -24,7 +24,10 @@ arc length between 15% and 65% of it, where the shipped field lies, which leaves
 about 10 s to re-form) shifted across it by up to `lateral`, of a radius uniform
 between the scenario's smallest and largest, none closer to another than a robot's width (so
 that a robot can pass between), the route itself unchanged (the root plans its path round them, agents/routes.py; a field that
-leaves no way through at its route_clearance is counted, not run).
+leaves no way through at its route_clearance is counted, not run). Each field runs as long after
+its root's target reaches the end of its path as the scenario does after its own (timed_as_shipped):
+a path round the obstacles up to 2.9 s longer at the target's speed (seed 1) would otherwise be
+judged before its target has arrived.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.geometry import cartesian_error
+from agents.routes import route_path
 from launch.analysis.montecarlo import CHAIN_CRITERIA, run_trials
 from launch.analysis.runner import run_in_process
 from launch.analysis.summary import separation
@@ -91,6 +95,22 @@ def obstacle_field(raw: dict, rng: np.random.Generator, draw: FieldDraw) -> dict
             placed.append({"center": [float(centre[0]), float(centre[1])], "radius": radius})
     tables["obstacles"] = placed
     return tables
+
+
+def timed_as_shipped(raw: dict, tables: dict) -> dict:
+    """The drawn field's tables run for as long after its root's target reaches the end of its
+    path as the scenario runs after its own: a field whose path round the obstacles is longer
+    (up to 2.9 s at speed 25 on seed 1) gets that much more time, one that is shorter less. Raises
+    ScenarioError where the field walls the route off."""
+    def arrival(scenario) -> float:
+        root = next(r for r in scenario.robots if r.route is not None)
+        path = route_path(root.pose, root.route, scenario.obstacles)
+        return (float(np.hypot(*np.diff(path, axis=0).T).sum()) - root.route.gap) / root.route.speed
+    shipped, drawn = parse(raw), parse(tables)
+    timed = copy.deepcopy(tables)
+    steps = math.ceil(round((shipped.duration + arrival(drawn) - arrival(shipped)) / shipped.dt, 6))
+    timed["scenario"]["duration"] = round(steps * shipped.dt, 9)
+    return timed
 
 
 def _chains(raw: dict) -> tuple[dict, dict]:
@@ -193,7 +213,8 @@ def _one(job: tuple) -> dict:
     if isinstance(draw, FieldDraw):
         tables = obstacle_field(raw, rng, draw)
         try:
-            return {"trial": t, "obstacles": tables["obstacles"], **run_encounter(tables)}
+            timed = timed_as_shipped(raw, tables)
+            return {"trial": t, "obstacles": tables["obstacles"], "duration": timed["scenario"]["duration"], **run_encounter(timed)}
         except ScenarioError as error:  # the field walls the route off at the root's route_clearance
             return {"trial": t, "obstacles": tables["obstacles"], "no_route": str(error)}
     drawn = draw_encounter(raw, rng, draw)

@@ -168,6 +168,37 @@ def test_an_encounter_says_when_its_chain_re_formed_and_which_followers_stand_fo
     assert standing_at_end(scenario, held, "4") and not standing_at_end(scenario, held, "5")
 
 
+def test_a_random_field_runs_as_long_after_its_target_arrives_as_the_scenario_does():
+    """`fleet encounters obstacle-field` judges a field's chain as long after its root's target
+    reaches the end of its path as the shipped scenario is judged after its own: a field whose
+    path round the obstacles is longer runs longer, so the chain is not judged before its
+    target has arrived (random field 65 of seed 1: 2.8 s longer)."""
+    from agents.waypoints import VirtualTarget
+    from launch.analysis.encounters import FieldDraw, obstacle_field, timed_as_shipped
+    from protocol.scenario import load_raw, parse
+
+    def steps_after_arrival(tables: dict) -> int:
+        scenario = parse(tables)
+        root = next(r for r in scenario.robots if r.route is not None)
+        target = VirtualTarget(root.pose, root.route, scenario.dt, scenario.obstacles)
+        k = 0
+        while target.s < target.total:
+            target.advance(target.pose()[:2])  # never waiting for its root
+            k += 1
+        return scenario.steps - k
+
+    raw = load_raw(scenario_path("obstacle-field"))
+    assert timed_as_shipped(raw, raw)["scenario"]["duration"] == raw["scenario"]["duration"]
+    shipped = steps_after_arrival(raw)
+    for t in (65, 0):
+        field = obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(t + 1)[t]), FieldDraw())
+        timed = timed_as_shipped(raw, field)
+        assert steps_after_arrival(field) < shipped
+        assert shipped <= steps_after_arrival(timed) <= shipped + 1, t
+    assert timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(66)[65]),
+                                                FieldDraw()))["scenario"]["duration"] > raw["scenario"]["duration"] + 2.5
+
+
 def _first_plans(name: str, value: str, *extra: str):
     from agents.first_plans import predicted
 
