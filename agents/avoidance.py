@@ -138,6 +138,16 @@ class Slots:
         used = rows[rows[:, 0] != PARKED]
         return used[:, 0:2].copy(), used[:, -1].copy()
 
+    def next_positions(self, p: np.ndarray, neighbours: tuple[Neighbour, ...], margins: dict[str, float], dt: float):
+        """(positions after the first input of their plans (n, 2), required distances plus their
+        margins (n,)) of the robots of `margins` among `neighbours` as fill put them in p's slots."""
+        rows = self._neighbour_view(p)
+        pick = [(i, margins[n.id]) for i, n in enumerate(neighbours[: self.params.neighbours]) if n.id in margins]
+        if not pick:
+            return np.zeros((0, 2)), np.zeros(0)
+        used = rows[[i for i, _ in pick]]
+        return step_poses(used[:, 0:3], used[:, 3:5], dt)[:, 0:2], used[:, -1] + np.array([m for _, m in pick])
+
     def fill(self, position, neighbours: tuple[Neighbour, ...]) -> tuple[np.ndarray, int]:
         """(parameters, how many robots and obstacles are in them) for robot j at `position`."""
         p = self._empty.copy()

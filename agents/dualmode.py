@@ -46,6 +46,12 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
     now, and braking stops this robot within the step, it brakes. The others' plans are one step
     old when used (the Algorithm's transmit step): a robot ahead that brakes at k is where it
     stands at k+1, not where its plan put it.
+  - The same rule keeps the next step the required distance plus a margin from where each robot
+    this one gives way to (Scenario.gives_way_to) is predicted at k+1 by the plan it sent: an
+    avoiding robot keeps its MPC's input within `compatible` of that plan, so it is there within
+    dv x dt; a script is exactly there (agents/factory.py: ahead_of). Why: in random field 65
+    (seed 1) robot 3 drove on towards robot 2, whose plan it gave way to, and when robot 2
+    braked instead, swerved into an obstacle's margin and stood there for good.
   - The step counts as avoiding ("active" or "relaxed"); its status says which and why.
 - Decision.avoid: "off" (nothing in range), "clear" (in range, no constraint binds), "active"
   (a distance constraint binds: the plan is bent by it), "relaxed" (the plan intrudes: the
@@ -76,10 +82,12 @@ class MPCController:
     INTRUSION = 1e-3  # clearance under which the plan counts as intruding (avoidance relaxed)
 
     def __init__(self, *, dt: float, setpoint: SetPoint, params: MPCParams, terminal_law=None, ocp=None,
-                 radius: float = 0.0, obstacles=()):
+                 radius: float = 0.0, obstacles=(), ahead=None):
         """`ocp` replaces the problem's solver (an object with FormationOCP's `solve`/`evaluate`),
         for benchmarks against other solvers; by default FormationOCP. radius: this robot's
-        safety radius; obstacles: the scenario's (both used with params.avoid only)."""
+        safety radius; obstacles: the scenario's; ahead: the robots it gives way to, each with how
+        far it may be from where its plan puts it a step on (agents/factory.py: ahead_of; all three
+        used with params.avoid only)."""
         if (terminal_law is None) != (params.terminal_radius is None):
             raise ValueError("dual-mode MPC needs both a terminal law and a terminal radius")
         self.dt = dt
@@ -98,6 +106,8 @@ class MPCController:
         self._before = None  # u(k-1), the rate limits' reference (None at k = 0)
         self._standing = None  # the robots in range as they stand at k (the one-step rule of _emergency)
         self._stop = None  # braking over the horizon from u(k-1)
+        self.ahead = dict(ahead or {})
+        self._relied = None  # the robots it gives way to at k+1 by their plans, (positions, required distances plus margins)
 
     def in_terminal_region(self, x_e) -> bool:
         r = self.params.terminal_radius
@@ -116,6 +126,7 @@ class MPCController:
         standing = self.slots.robots(slots) if near else None
         # the one-step rule's robots as they stand: if there are any and braking stops this robot within the step
         self._standing = standing if near and len(standing[0]) and self._stop[0, 0] == 0.0 else None
+        self._relied = self.slots.next_positions(slots, neighbours, self.ahead, self.dt) if self._standing is not None else None
         decision = None
         promise = self._plan[0] if obs.relied_on and self._before is not None else None
         if self.in_terminal_region(x_e):
@@ -274,13 +285,15 @@ class MPCController:
 
     def _guard(self, q_j, u) -> float:
         """The smallest distance minus required distance at k+1 under u from the robots in range as
-        they stand at k; inf with none in range, or where braking cannot stop this robot in a step
-        (then no standing robot can be kept clear by it)."""
+        they stand at k, and from where the robots this one gives way to are predicted at k+1 by
+        their plans (less their margins: self.ahead); inf with none in range, or where braking cannot stop
+        this robot in a step (then no standing robot can be kept clear by it)."""
         if self._standing is None:
             return np.inf
         at, required = self._standing
         p = step_poses(np.asarray(q_j, dtype=np.float64)[None, :], np.asarray(u, dtype=np.float64)[None, :], self.dt)[0, :2]
-        return float((np.hypot(*(at - p).T) - required).min())
+        then, needed = self._relied
+        return float(min((np.hypot(*(at - p).T) - required).min(), (np.hypot(*(then - p).T) - needed).min(initial=np.inf)))
 
     def _within_rates(self, plan: np.ndarray) -> np.ndarray:
         """plan (H, 2) brought within the rate limits step by step from u(k-1); itself without them."""

@@ -88,11 +88,11 @@ class VirtualTarget:
 class WaypointController:
     """The root's controller: MPC on the slot behind the virtual target (mode "mpc")."""
 
-    def __init__(self, route: Route, *, start, dt: float, params: MPCParams, radius: float = 0.0, obstacles=()):
+    def __init__(self, route: Route, *, start, dt: float, params: MPCParams, radius: float = 0.0, obstacles=(), ahead=None):
         self.target = VirtualTarget(start, route, dt, obstacles)
         self.horizon = params.horizon
         self.mpc = MPCController(dt=dt, setpoint=SetPoint.from_cartesian(-route.gap, 0.0), params=params,
-                                 radius=radius, obstacles=obstacles)
+                                 radius=radius, obstacles=obstacles, ahead=ahead)
 
     def step(self, obs: Observation) -> Decision:
         target = self.target.pose()

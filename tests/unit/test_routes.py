@@ -226,16 +226,19 @@ def test_a_robot_others_rely_on_keeps_near_the_plan_it_sent_in_a_shallow_merge()
 
 
 def test_a_robot_standing_before_an_obstacle_turns_away_and_the_chain_reforms(monkeypatch):
-    """Random field 93 of `fleet encounters obstacle-field` (seed 1): robot 3 came to stand before
-    an obstacle at its required distance, its slot beyond, and the MPC's linearised problem kept it
-    there (turning raises the heading error before driving lowers the rest), the chain behind it.
-    Solved again from guesses that turn on the spot and then drive (once, at step 90), it gets round,
-    and every follower re-forms with no pair too close; without the restarts robots 3-5 never do."""
+    """Random field 53 of `fleet encounters obstacle-field` (seed 1): the root came to stand before
+    an obstacle at its required distance, its target round it, and the MPC's linearised problem
+    kept it there (turning raises the heading error before driving lowers the rest), the chain
+    behind it. Solved again from guesses that turn on the spot and then drive (the root first at
+    step 54), it gets round, and every follower re-forms with no pair too close; without the
+    restarts the root and every follower stand there for good. (Field 93, on which this was first
+    traced with robot 3, re-forms without the restarts since the one-step rule's margin from
+    plans.)"""
     from agents.dualmode import MPCController
     from launch.analysis.encounters import FieldDraw, obstacle_field
 
     raw = load_raw(scenario_path("obstacle-field"))
-    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(94)[93]), FieldDraw()))
+    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(54)[53]), FieldDraw()))
     restarted = []
     record = run_in_process(scenario, inspect=lambda k, controllers, decisions: restarted.extend(
         k for d in decisions if "restarted turning" in d.status))
@@ -247,9 +250,10 @@ def test_a_robot_standing_before_an_obstacle_turns_away_and_the_chain_reforms(mo
             assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
     with monkeypatch.context() as patched:
         patched.setattr(MPCController, "_stalled", lambda self, result: False)
-        stuck = build_summary(scenario, run_in_process(scenario), mode="in-process")
-    err = stuck["robots"]["3"]["final_error"]
-    assert math.hypot(err["dx"], err["dy"]) > 0.5, err
+        stuck = run_in_process(scenario)
+    def driven(run):  # over the last 5 s, per robot
+        return np.hypot(*np.diff(run.poses[-26:, :, :2], axis=0).T).sum(axis=1)
+    assert (driven(record) > 100.0).all() and (driven(stuck) < 1.0).all(), (driven(record), driven(stuck))
 
 
 def test_a_follower_far_behind_goes_round_an_obstacle_instead_of_standing_before_it():
@@ -257,19 +261,37 @@ def test_a_follower_far_behind_goes_round_an_obstacle_instead_of_standing_before
     slot, stood before an obstacle for good, its solved plan intruding by 15.5 each step and braked.
     The terminal constraint was out of reach, and its slack was freed together with the distance
     constraints', whose penalty (1e5 per unit) the tracking cost outweighed. Freed one at a time
-    (agents/sqp.py), the distance constraints stay hard, and where the solver's plan still intrudes
-    the plan sent is kept if it does not (agents/dualmode.py): every follower re-forms, no pair
-    too close."""
+    (agents/sqp.py), the distance constraints stay hard, and every follower re-forms, no pair too
+    close. (Where the solver's plan still intrudes the plan sent is kept if it does not,
+    agents/dualmode.py; it was applied here until the one-step rule's margin from plans, and is
+    no longer needed here.)"""
     from launch.analysis.encounters import FieldDraw, obstacle_field
 
     raw = load_raw(scenario_path("obstacle-field"))
     scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(152)[151]), FieldDraw()))
-    kept = []
-    record = run_in_process(scenario, inspect=lambda k, controllers, decisions: kept.extend(
-        k for d in decisions if d.mode == "relaxed" and "kept warm start" in d.status))
-    summary = build_summary(scenario, record, mode="in-process")
-    assert kept and summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
+    summary = build_summary(scenario, run_in_process(scenario), mode="in-process")
+    assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
     for rid, robot in summary["robots"].items():
         if robot["leader"] is not None:
             err = robot["final_error"]
             assert math.hypot(err["dx"], err["dy"]) <= 0.5 and abs(err["dtheta"]) <= 0.05, (rid, err)
+
+
+def test_a_follower_keeps_a_step_clear_of_where_the_plan_of_a_robot_it_gives_way_to_puts_it():
+    """Random field 65 of `fleet encounters obstacle-field` (seed 1): robot 3 gave way to robot 2's
+    plan, which drove on towards it, while robot 2, held at an obstacle, braked; robot 3 swerved
+    into another obstacle's margin and robots 3-5 stood there for good. The one-step rule keeping
+    its next step compatible's dv x dt more than the required distance from where robot 2's plan
+    puts robot 2 a step on (agents/dualmode.py), robot 3 holds back, and every follower re-forms
+    with no pair too close; without that margin robot 3 stands for good."""
+    from agents.avoidance import Slots
+    from launch.analysis.encounters import FieldDraw, obstacle_field, run_encounter, timed_as_shipped
+
+    raw = load_raw(scenario_path("obstacle-field"))
+    field = timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(66)[65]), FieldDraw()))
+    held = run_encounter(field)
+    assert held["reformed"] and held["unsafe_pairs"] == 0 and held["min_ratio"] > 1.0, held
+    with pytest.MonkeyPatch.context() as patched:
+        patched.setattr(Slots, "next_positions", lambda self, p, neighbours, margins, dt: (np.zeros((0, 2)), np.zeros(0)))
+        stuck = run_encounter(field)
+    assert "3" in stuck["standing"], stuck
