@@ -151,7 +151,7 @@ class MPCController:
         rely on the plan sent (promise: its input for this step), its input is within
         avoid.compatible of it; else None."""
         clearance = self.ocp.evaluate(np.vstack([decision.u, decision.plan[:-1]]), p)[3]
-        if clearance < 0 or self._guard(p[0:3], decision.u) < -self.INTRUSION:
+        if clearance < 0 or self._guard(p[0:3], decision.u)[0] < -self.INTRUSION:
             self._left_terminal = "terminal input unsafe"
             return None
         compatible = self.params.avoid.compatible
@@ -226,12 +226,12 @@ class MPCController:
                 if kept > clearance and (chosen is None or kept > chosen[2]):
                     chosen, why = (plan, cost, kept), f"{name} (the plan found intruded by {-clearance:.3g})"
         first = (used if chosen is None else chosen[0])[0]
-        guard = self._guard(q_j, first)
+        guard, where = self._guard(q_j, first)
         if guard < -self.INTRUSION:
             stop = self._stop
-            if self._guard(q_j, stop[0]) > guard:
+            if self._guard(q_j, stop[0])[0] > guard:
                 cost, _, _, kept = self.ocp.evaluate(stop, p)
-                chosen, why = (stop, cost, kept), f"braking (its next step {-guard:.3g} inside a robot's distance where it stands)"
+                chosen, why = (stop, cost, kept), f"braking (its next step {-guard:.3g} inside a robot's distance {where})"
         return None if chosen is None else (*chosen, why)
 
     def _exact(self, result, p):
@@ -283,17 +283,19 @@ class MPCController:
         stop = [min(max(0.0, bounds.v_min), bounds.v_max), min(max(0.0, bounds.w_min), bounds.w_max)]
         return self._within_rates(np.tile(stop, (self.horizon, 1)))
 
-    def _guard(self, q_j, u) -> float:
-        """The smallest distance minus required distance at k+1 under u from the robots in range as
-        they stand at k, and from where the robots this one gives way to are predicted at k+1 by
-        their plans (less their margins: self.ahead); inf with none in range, or where braking cannot stop
-        this robot in a step (then no standing robot can be kept clear by it)."""
+    def _guard(self, q_j, u) -> tuple[float, str]:
+        """(the smallest distance minus required distance at k+1 under u, from where): from the
+        robots in range as they stand at k ("where it stands"), and from where the robots this one
+        gives way to are predicted at k+1 by their plans, less their margins (self.ahead; "where
+        its plan puts it"); inf with none in range, or where braking cannot stop this robot in a
+        step (then no standing robot can be kept clear by it)."""
         if self._standing is None:
-            return np.inf
+            return np.inf, ""
         at, required = self._standing
         p = step_poses(np.asarray(q_j, dtype=np.float64)[None, :], np.asarray(u, dtype=np.float64)[None, :], self.dt)[0, :2]
         then, needed = self._relied
-        return float(min((np.hypot(*(at - p).T) - required).min(), (np.hypot(*(then - p).T) - needed).min(initial=np.inf)))
+        now, planned = float((np.hypot(*(at - p).T) - required).min()), float((np.hypot(*(then - p).T) - needed).min(initial=np.inf))
+        return (now, "where it stands") if now <= planned else (planned, "where its plan puts it")
 
     def _within_rates(self, plan: np.ndarray) -> np.ndarray:
         """plan (H, 2) brought within the rate limits step by step from u(k-1); itself without them."""

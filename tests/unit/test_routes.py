@@ -146,7 +146,7 @@ def test_a_follower_brakes_where_its_next_step_would_reach_the_robot_ahead_as_it
     scenario = parse(raw)
     guarded = []
     record = run_in_process(scenario, inspect=lambda k, controllers, decisions: guarded.extend(
-        d for d in decisions if "where it stands" in d.status))
+        d for d in decisions if "braking (its next step" in d.status))
     summary = build_summary(scenario, record, mode="in-process")
     assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
     assert guarded and all(d.avoid in ("active", "relaxed") and d.u[0] == 0.0 for d in guarded)
