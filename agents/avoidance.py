@@ -17,6 +17,12 @@ fill them, nearest first (ties by id, so every process fills them in the same or
 are parked far away with a zero distance, where their constraints cannot bind. One compiled
 problem serves every robot with the same H, Q, R, U and slot counts.
 
+A gap between two obstacles narrower than 2 (r_j + margin) at their edges is closed to robot
+j's constraints though a robot fits through it; its MPC, drawn towards it, drives in and stands
+at the required distance from both for good (random field 119 of seed 3, docs/avoidance.md). So
+each such gap is filled with a disc touching both edges (closed_gaps), among the obstacles robot
+j avoids (Slots); the world and the safety figures know only the scenario's obstacles.
+
 Only positions at the sampling instants are constrained, as the summary checks them: at v = 50
 and dt = 0.2 a robot moves 10 per step, more than a safety distance of 6, so `margin` is what
 keeps the path between samples clear too (chosen: 1.0 by default; the paper gives no units).
@@ -106,11 +112,34 @@ def by_approach(pose, plan: np.ndarray, neighbours: tuple[Neighbour, ...], dt: f
     return tuple(neighbours[i] for i in order)
 
 
+@dataclass(frozen=True)
+class Disc:
+    center: tuple[float, float]
+    radius: float
+
+
+def closed_gaps(obstacles, width: float) -> tuple[Disc, ...]:
+    """A disc filling each gap narrower than `width` between two obstacles' edges (centred in it
+    on the line between their centres, touching both): a gap a robot's distance constraints
+    cannot pass, made solid, so that a robot drawn towards it does not drive in and stand."""
+    discs = []
+    for i, a in enumerate(obstacles):
+        for b in obstacles[i + 1:]:
+            centres = math.hypot(b.center[0] - a.center[0], b.center[1] - a.center[1])
+            gap = centres - a.radius - b.radius
+            if 0.0 < gap < width:
+                f = (a.radius + gap / 2.0) / centres
+                discs.append(Disc((a.center[0] + f * (b.center[0] - a.center[0]), a.center[1] + f * (b.center[1] - a.center[1])), gap / 2.0))
+    return tuple(discs)
+
+
 class Slots:
     """The avoidance part of the problem's parameter vector, filled per step."""
 
     def __init__(self, params: AvoidParams, horizon: int, radius: float, obstacles=()):
-        self.params, self.horizon, self.radius, self.obstacles = params, horizon, radius, tuple(obstacles)
+        obstacles = tuple(obstacles)
+        obstacles += closed_gaps(obstacles, 2.0 * (radius + params.margin))
+        self.params, self.horizon, self.radius, self.obstacles = params, horizon, radius, obstacles
         self.size = self.size_for(params, horizon)
         self._empty = np.zeros(self.size)
         nb = self._neighbour_view(self._empty)

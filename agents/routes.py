@@ -16,9 +16,14 @@ keeps at least R from every centre, weighted by its length; Dijkstra gives the l
 is within a factor 1 / cos(pi / SIDES) (0.8 % at 24 sides) of the shortest path round the
 discs themselves.
 
-- A waypoint inside a grown disc is moved radially out to its edge (the waypoint is the
-  scenario's wish, the clearance the robot's need); one that is then inside another disc is
-  left out, and if that was the last waypoint, the scenario is refused.
+- A waypoint inside a grown disc, other than the last, is left out: the path goes from the one
+  before to the one after round the obstacle (the waypoint is the scenario's wish, the
+  clearance the robot's need). Moved radially out to the disc's edge instead (as before), the
+  path made a hairpin to that point and back, sometimes into a pocket between obstacles whose
+  only way out was the way in: in random fields the root stood there for good (seed 7 field
+  23, seed 1 field 53 without the restarts; docs/avoidance.md). The last waypoint, the goal, is
+  moved radially out to the disc's edge; if it is then inside another disc, the scenario is
+  refused.
 - A start inside a grown disc (a robot placed near an obstacle, a route given mid-run)
   shrinks that disc to the start's distance for this route: the robot drives out the way it
   can, and the rest of the route keeps what clearance is left.
@@ -42,8 +47,9 @@ class RouteError(ValueError):
 
 def planned_path(points, obstacles, clearance: float) -> np.ndarray:
     """points: (M, 2), the start then the waypoints; obstacles: objects with .center, .radius.
-    The planned polyline, (P, 2), from points[0] through the waypoints (moved out of the grown
-    obstacles, or left out) to the last; points themselves when there is nothing to avoid."""
+    The planned polyline, (P, 2), from points[0] through the waypoints (those inside the grown
+    obstacles left out, the last moved out) to the last; points themselves when there is nothing
+    to avoid."""
     points = np.asarray(points, dtype=np.float64)
     if clearance <= 0 or not obstacles:
         return points
@@ -68,6 +74,9 @@ def route_path(start, route, obstacles=()) -> np.ndarray:
 def _reachable(waypoints: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> list[np.ndarray]:
     goals = []
     for n, p in enumerate(waypoints):
+        last = n == len(waypoints) - 1
+        if not last and np.any(np.hypot(*(p - centres).T) < radii):
+            continue  # inside a grown disc: left out, the path goes round
         for c, r in zip(centres, radii):
             d = math.hypot(*(p - c))
             if d < r:

@@ -26,7 +26,7 @@ between the scenario's smallest and largest, none closer to another than a robot
 that a robot can pass between), the route itself unchanged (the root plans its path round them, agents/routes.py; a field that
 leaves no way through at its route_clearance is counted, not run). Each field runs as long after
 its root's target reaches the end of its path as the scenario does after its own (timed_as_shipped):
-a path round the obstacles up to 2.9 s longer at the target's speed (seed 1) would otherwise be
+a path round the obstacles up to 2.8 s longer at the target's speed (seed 1) would otherwise be
 judged before its target has arrived.
 """
 
@@ -100,7 +100,7 @@ def obstacle_field(raw: dict, rng: np.random.Generator, draw: FieldDraw) -> dict
 def timed_as_shipped(raw: dict, tables: dict) -> dict:
     """The drawn field's tables run for as long after its root's target reaches the end of its
     path as the scenario runs after its own: a field whose path round the obstacles is longer
-    (up to 2.9 s at speed 25 on seed 1) gets that much more time, one that is shorter less. Raises
+    (up to 2.8 s at speed 25 on seed 1) gets that much more time, one that is shorter less. Raises
     ScenarioError where the field walls the route off."""
     def arrival(scenario) -> float:
         root = next(r for r in scenario.robots if r.route is not None)

@@ -168,11 +168,42 @@ def test_an_encounter_says_when_its_chain_re_formed_and_which_followers_stand_fo
     assert standing_at_end(scenario, held, "4") and not standing_at_end(scenario, held, "5")
 
 
+def test_a_gap_closed_to_the_distance_constraints_is_filled_and_a_wider_one_is_not():
+    from agents.avoidance import closed_gaps
+    from protocol.scenario.model import Obstacle
+
+    a, b, far = Obstacle((0.0, 0.0), 10.0), Obstacle((27.8, 0.0), 10.0), Obstacle((0.0, 40.0), 10.0)  # edges 7.8 and 20 apart
+    (disc,) = closed_gaps((a, b, far), 8.0)
+    assert disc.center == pytest.approx((13.9, 0.0)) and disc.radius == pytest.approx(3.9)  # touching both edges
+    assert closed_gaps((a, b, far), 7.8) == () and closed_gaps((a, far), 8.0) == ()
+
+
+def test_a_root_drawn_towards_a_gap_closed_to_its_constraints_does_not_drive_in_and_stand():
+    """Random field 119 of `fleet encounters obstacle-field` (seed 3): the root's path turns north
+    by 1.45 rad round an obstacle while its target's plan runs straight on into the gap between two
+    obstacles 7.81 apart at their edges, open to a robot of radius 3 but closed to its distance
+    constraints (2 x (3 + 1) = 8). The root drove in and stood at its required distance from both
+    for good, the chain behind it. With such gaps filled by a disc among the obstacles each robot
+    avoids (agents/avoidance.py: closed_gaps), it goes round, and every follower re-forms."""
+    import agents.avoidance
+    from launch.analysis.encounters import FieldDraw, obstacle_field, run_encounter, timed_as_shipped
+    from protocol.scenario import load_raw
+
+    raw = load_raw(scenario_path("obstacle-field"))
+    field = timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(3).spawn(120)[119]), FieldDraw()))
+    held = run_encounter(field)
+    assert held["reformed"] and held["unsafe_pairs"] == 0, held
+    with pytest.MonkeyPatch.context() as patched:
+        patched.setattr(agents.avoidance, "closed_gaps", lambda obstacles, width: ())
+        stuck = run_encounter(field)
+    assert stuck["standing"] == ["2", "3", "4", "5"], stuck
+
+
 def test_a_random_field_runs_as_long_after_its_target_arrives_as_the_scenario_does():
     """`fleet encounters obstacle-field` judges a field's chain as long after its root's target
     reaches the end of its path as the shipped scenario is judged after its own: a field whose
     path round the obstacles is longer runs longer, so the chain is not judged before its
-    target has arrived (random field 65 of seed 1: 2.8 s longer)."""
+    target has arrived (random field 191 of seed 1: 2.8 s longer)."""
     from agents.waypoints import VirtualTarget
     from launch.analysis.encounters import FieldDraw, obstacle_field, timed_as_shipped
     from protocol.scenario import load_raw, parse
@@ -190,12 +221,12 @@ def test_a_random_field_runs_as_long_after_its_target_arrives_as_the_scenario_do
     raw = load_raw(scenario_path("obstacle-field"))
     assert timed_as_shipped(raw, raw)["scenario"]["duration"] == raw["scenario"]["duration"]
     shipped = steps_after_arrival(raw)
-    for t in (65, 0):
+    for t in (191, 0):
         field = obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(t + 1)[t]), FieldDraw())
         timed = timed_as_shipped(raw, field)
         assert steps_after_arrival(field) < shipped
         assert shipped <= steps_after_arrival(timed) <= shipped + 1, t
-    assert timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(66)[65]),
+    assert timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(192)[191]),
                                                 FieldDraw()))["scenario"]["duration"] > raw["scenario"]["duration"] + 2.5
 
 

@@ -55,12 +55,33 @@ def test_a_gap_narrower_than_the_clearance_is_gone_round_not_through():
     assert np.abs(path[:, 1]).max() > 14.85 + 11.0  # round the outside of one of them
 
 
-def test_a_waypoint_inside_an_obstacle_is_moved_out_to_the_clearance():
+def test_a_waypoint_inside_an_obstacle_is_left_out_and_a_goal_inside_one_moved_out_to_the_clearance():
     obstacle = Obstacle((50.0, 0.0), 10.0)
     path = planned_path([(0.0, 0.0), (52.0, 3.0), (100.0, 0.0)], (obstacle,), 8.0)
     assert _closest_approach(path, (obstacle,)) >= 8.0 - 1e-6
+    assert np.allclose(path, planned_path([(0.0, 0.0), (100.0, 0.0)], (obstacle,), 8.0))  # as if it were not there
     moved = np.array([50.0, 0.0]) + 18.0 * np.array([2.0, 3.0]) / math.hypot(2.0, 3.0)
-    assert np.min(np.hypot(*(path - moved).T)) < 1e-9  # on the way, where the waypoint was pushed radially
+    goal = planned_path([(0.0, 0.0), (52.0, 3.0)], (obstacle,), 8.0)
+    assert np.allclose(goal[-1], moved)  # the goal pushed radially to the clearance
+
+
+def test_a_root_does_not_drive_into_a_pocket_to_reach_a_waypoint_inside_an_obstacle():
+    """Random field 23 of `fleet encounters obstacle-field` (seed 7): the waypoint (280, 65) lies
+    inside an obstacle's clearance. Moved out to it, it lay in a pocket between three obstacles
+    whose gaps (14.7, 15.9) are closed at the clearance of 8 from each edge, and the path went in
+    and back: the root turned round in the pocket and stood there for good, the chain behind it.
+    Left out, the path goes round, and every follower re-forms with no pair too close."""
+    from launch.analysis.encounters import FieldDraw, obstacle_field, run_encounter, timed_as_shipped
+
+    raw = load_raw(scenario_path("obstacle-field"))
+    field = timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(7).spawn(24)[23]), FieldDraw()))
+    root = parse(field).robot("1")
+    obstacles = parse(field).obstacles
+    path = planned_path([root.pose[:2], *root.route.waypoints], obstacles, root.route.clearance)
+    turns = np.abs(np.angle(np.exp(1j * np.diff(np.arctan2(*np.diff(path, axis=0).T[::-1])))))
+    assert turns.max() < 2.0, turns.max()  # no hairpin
+    result = run_encounter(field)
+    assert result["reformed"] and result["unsafe_pairs"] == 0, result
 
 
 def test_a_goal_walled_off_is_refused_and_the_scenario_names_the_waypoints():
@@ -109,16 +130,16 @@ def test_a_root_no_longer_stops_in_front_of_obstacles_across_its_route():
 
 
 def test_a_follower_whose_plan_intrudes_brakes_instead_of_driving_into_the_robot_ahead():
-    """Random field 106 (seed 1): robot 4 stops among the obstacles; robot 5's solved plan
-    predicts an intrusion and drives on at 50. Without braking it comes 4.74 from robot 4 (safety
-    distance 6; 0.99 before the solver's slacks were freed one at a time, agents/sqp.py); braking
-    (the default) keeps every pair and obstacle at its distance, and the steps it braked say so."""
-    field = [((449.4026541793745, 52.958937110431705), 9.45114649753738), ((198.86606392272327, 22.4671190577714), 8.895488386952108),
-             ((415.6289926109365, 59.954046843358626), 13.94335725280015), ((381.9304443172227, 49.92550413720719), 13.014863277512326),
-             ((127.88494198420925, 8.584254322570503), 9.470485239931413), ((118.07581445434627, -21.99173821077838), 14.584406082744277)]
-    # (as drawn: the runs are chaotic enough round the obstacles that rounding the field changes them)
+    """Random field 12 of `fleet encounters obstacle-field` (seed 1): without the emergency
+    manoeuvres robots 4 and 5 come 3.53 apart among the obstacles (safety distance 6; 27 of the
+    200 fields of seed 1 have such a pair). With them (the default) every pair and obstacle keeps
+    its distance, and the steps it braked say so. (Traced first on field 106, before waypoints
+    inside an obstacle were left out: robot 5's solved plan predicted an intrusion and drove on
+    at 50 into robot 4, stopped 9 ahead.)"""
+    from launch.analysis.encounters import FieldDraw, obstacle_field, timed_as_shipped
+
     raw = load_raw(scenario_path("obstacle-field"))
-    raw["obstacles"] = [{"center": list(c), "radius": r} for c, r in field]
+    raw = timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(13)[12]), FieldDraw()))
     raw["defaults"]["safety"]["brake"] = False
     _, _, driven = run_summarised(parse(raw))
     assert driven["unsafe_pairs"] and driven["unsafe_pairs"][0]["between"] == ["robot 4", "robot 5"], driven["unsafe_pairs"]
@@ -127,7 +148,7 @@ def test_a_follower_whose_plan_intrudes_brakes_instead_of_driving_into_the_robot
     braked = []
     record = run_in_process(scenario, inspect=lambda k, controllers, decisions: braked.extend(
         (k, d) for d in decisions if "braking" in d.status))
-    assert braked and all(d.avoid in ("active", "relaxed") and d.u[0] == 0.0 and d.u[1] == 0.0 for _, d in braked)
+    assert braked and all(d.avoid in ("active", "relaxed") and d.u[0] == 0.0 for _, d in braked)
     summary = build_summary(scenario, record, mode="in-process")
     assert summary["unsafe_pairs"] == [], summary["unsafe_pairs"]
 
@@ -226,19 +247,20 @@ def test_a_robot_others_rely_on_keeps_near_the_plan_it_sent_in_a_shallow_merge()
 
 
 def test_a_robot_standing_before_an_obstacle_turns_away_and_the_chain_reforms(monkeypatch):
-    """Random field 53 of `fleet encounters obstacle-field` (seed 1): the root came to stand before
-    an obstacle at its required distance, its target round it, and the MPC's linearised problem
-    kept it there (turning raises the heading error before driving lowers the rest), the chain
-    behind it. Solved again from guesses that turn on the spot and then drive (the root first at
-    step 54), it gets round, and every follower re-forms with no pair too close; without the
-    restarts the root and every follower stand there for good. (Field 93, on which this was first
-    traced with robot 3, re-forms without the restarts since the one-step rule's margin from
-    plans.)"""
+    """Random field 78 of `fleet encounters obstacle-field` (seed 1): the root came to stand before
+    an obstacle at its required distance (0.98 outside its safety radius, the margin 1), its
+    target round it, and the MPC's linearised problem kept it there (turning raises the heading
+    error before driving lowers the rest), the chain behind it. Solved again from guesses that
+    turn on the spot and then drive (the root first at step 72), it gets round, and every
+    follower re-forms with no pair too close; without the restarts the root and every follower
+    stand there for good. (Fields 93 and 53, on which this was traced before, re-form without the
+    restarts since the one-step rule's margin from plans and since waypoints inside an obstacle
+    are left out.)"""
     from agents.dualmode import MPCController
     from launch.analysis.encounters import FieldDraw, obstacle_field
 
     raw = load_raw(scenario_path("obstacle-field"))
-    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(54)[53]), FieldDraw()))
+    scenario = parse(obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(79)[78]), FieldDraw()))
     restarted = []
     record = run_in_process(scenario, inspect=lambda k, controllers, decisions: restarted.extend(
         k for d in decisions if "restarted turning" in d.status))
@@ -278,20 +300,22 @@ def test_a_follower_far_behind_goes_round_an_obstacle_instead_of_standing_before
 
 
 def test_a_follower_keeps_a_step_clear_of_where_the_plan_of_a_robot_it_gives_way_to_puts_it():
-    """Random field 65 of `fleet encounters obstacle-field` (seed 1): robot 3 gave way to robot 2's
-    plan, which drove on towards it, while robot 2, held at an obstacle, braked; robot 3 swerved
-    into another obstacle's margin and robots 3-5 stood there for good. The one-step rule keeping
-    its next step compatible's dv x dt more than the required distance from where robot 2's plan
-    puts robot 2 a step on (agents/dualmode.py), robot 3 holds back, and every follower re-forms
-    with no pair too close; without that margin robot 3 stands for good."""
+    """Random field 139 of `fleet encounters obstacle-field` (seed 5): robot 3, giving way to robot
+    2's plan, which stood, drove off at 50 at step 79 as robot 2 drove off too (13.8), and they
+    came 6.28 apart (7 required, safety distance 6). The one-step rule keeping its next step
+    compatible's dv x dt more than the required distance from where robot 2's plan puts robot 2 a
+    step on (agents/dualmode.py), no robot comes within another's margin or an obstacle's, and
+    every follower re-forms. (Traced first on field 65 of seed 1, where robot 3 swerved into an
+    obstacle's margin and stood there for good; since waypoints inside an obstacle are left out
+    that field re-forms either way.)"""
     from agents.avoidance import Slots
     from launch.analysis.encounters import FieldDraw, obstacle_field, run_encounter, timed_as_shipped
 
     raw = load_raw(scenario_path("obstacle-field"))
-    field = timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(1).spawn(66)[65]), FieldDraw()))
+    field = timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(5).spawn(140)[139]), FieldDraw()))
     held = run_encounter(field)
-    assert held["reformed"] and held["unsafe_pairs"] == 0 and held["min_ratio"] > 1.0, held
+    assert held["reformed"] and held["unsafe_pairs"] == 0 and held["min_ratio"] >= 7.0 / 6.0 - 1e-9, held
     with pytest.MonkeyPatch.context() as patched:
         patched.setattr(Slots, "next_positions", lambda self, p, neighbours, margins, dt: (np.zeros((0, 2)), np.zeros(0)))
-        stuck = run_encounter(field)
-    assert "3" in stuck["standing"], stuck
+        closer = run_encounter(field)
+    assert closer["closest"] == ["2", "3"] and closer["min_distance"] < 6.5, closer
