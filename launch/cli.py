@@ -18,7 +18,7 @@
     fleet ctl RUN_DIR reshape|route FILE [--at STEP]   change it: new leaders and set points, or a root's route
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
     fleet montecarlo SCENARIO [--trials M] [--seed S] [--offset R] [--heading A] [--workers W] [--out DIR]
-    fleet encounters SCENARIO [--trials M] [--seed S] [--angles A B] [--offset D] [--workers W] [--out DIR]
+    fleet encounters SCENARIO [--trials M] [--seed S] [--angles A B] [--offset D] [--lone] [--workers W] [--out DIR]
 
 Exit codes: 0 success; 2 bad scenario or arguments (one line naming the field, nothing
 started); 1 a run or process failed; 130 / 143 stopped by SIGINT / SIGTERM.
@@ -158,6 +158,8 @@ def _analysis_parsers(sub) -> None:
     enc.add_argument("--offset", type=float,
                      help="lateral offsets of the second formation in [-offset, offset] (default 10); obstacle fields: of the obstacles (default 20)")
     enc.add_argument("--speeds", type=float, nargs=2, metavar=("LO", "HI"), help="its root's speed (default: its own +-10%%)")
+    enc.add_argument("--lone", choices=("a", "b"), help="one formation's root alone, a formation meeting a single robot: "
+                     "a (ranked first: the formation gives way to it) or b (ranked second: it gives way)")
     enc.add_argument("--workers", type=int, default=0, help="worker processes (default: one per core)")
     enc.add_argument("--out", type=Path, help="output directory (default runs/encounters-<scenario>-seed<S>/)")
     ctl = sub.add_parser("ctl", help="a running fleet: status (each robot's mode, errors, leader, liveness); "
@@ -480,12 +482,14 @@ def cmd_encounters(args) -> int:
     if what is None:
         return _usage(f"fleet encounters: {args.scenario} needs two waypoint roots (crossing-formations' kind) "
                       "or one and obstacles (obstacle-field's)")
-    workers, out = _study_setup(args, scenario, "encounters")
+    if args.lone is not None and what != "formations":
+        return _usage(f"fleet encounters: --lone needs two waypoint roots (crossing-formations' kind), {args.scenario} has one")
+    workers, out = _study_setup(args, scenario, f"encounters-lone-{args.lone}" if args.lone else "encounters")
     if what == "formations":
         draw = EncounterDraw(angles=tuple(args.angles), offset=10.0 if args.offset is None else args.offset,
-                             speeds=tuple(args.speeds) if args.speeds else None)
-        print(f"{scenario.name}: {args.trials} encounters at {args.angles[0]:g}-{args.angles[1]:g} degrees, lateral offsets up to "
-              f"{draw.offset:g}, seed {args.seed}, {workers} workers")
+                             speeds=tuple(args.speeds) if args.speeds else None, lone=args.lone)
+        print(f"{scenario.name}: {args.trials} encounters{f' with {args.lone} alone' if args.lone else ''} at "
+              f"{args.angles[0]:g}-{args.angles[1]:g} degrees, lateral offsets up to {draw.offset:g}, seed {args.seed}, {workers} workers")
     else:
         draw = FieldDraw() if args.offset is None else FieldDraw(lateral=args.offset)
         print(f"{scenario.name}: {args.trials} random obstacle fields ({len(scenario.obstacles)} obstacles within {draw.lateral:g} "
@@ -502,7 +506,7 @@ def cmd_encounters(args) -> int:
           + f"; smallest distance / safety distance {summary['smallest_ratio']:.3f}"
           + (f"; unsafe at angles {summary['unsafe_angles']}" if summary["unsafe_angles"] else "")
           + (f"; {summary['no_route']} fields left no way through (not run)" if summary["no_route"] else ""))
-    (out / "encounters.json").write_text(json.dumps({"scenario": scenario.name, "trials": args.trials, "seed": args.seed,
+    (out / "encounters.json").write_text(json.dumps({"scenario": scenario.name, "trials": args.trials, "seed": args.seed, "lone": args.lone,
                                                       "angles": args.angles, "offset": draw.offset if what == "formations" else draw.lateral,
                                                       "overrides": args.overrides,
                                                       "summary": summary, "results": results}, indent=1) + "\n")

@@ -52,6 +52,7 @@ class EncounterDraw:
     angles: tuple[float, float] = (0.0, 180.0)  # degrees between the two courses
     offset: float = 10.0  # lateral offsets uniform in [-offset, offset]
     speeds: tuple[float, float] | None = None  # b's root speed; None: its shipped speed +-10% (within U)
+    lone: str | None = None  # "a" or "b": that chain's root alone, without its followers (a formation meeting a single robot)
 
 
 STANDING_S = 5.0  # a follower not re-formed that drove less than its safety radius in this long at the end stands
@@ -120,9 +121,11 @@ def _chains(raw: dict) -> tuple[dict, dict]:
     return roots[0], roots[1]
 
 
-def encounter(raw: dict, *, angle: float, offset: float = 0.0, speed: float | None = None) -> dict:
+def encounter(raw: dict, *, angle: float, offset: float = 0.0, speed: float | None = None, lone: str | None = None) -> dict:
     """The tables with chain b turned so that its course makes `angle` degrees with a's, shifted by
-    `offset` across its course, its root at `speed`, both roots reaching the origin together."""
+    `offset` across its course, its root at `speed`, both roots reaching the origin together;
+    lone "a" or "b": that chain's root alone, its followers left out (a ranks first: b's robots
+    give way to a's)."""
     tables = copy.deepcopy(raw)
     a, b = _chains(tables)
     heading_a, heading_b = float(a["pose"][2]), float(b["pose"][2])
@@ -138,16 +141,25 @@ def encounter(raw: dict, *, angle: float, offset: float = 0.0, speed: float | No
         x, y = c * x - s * y, s * x + c * y
         return [x - math.cos(course) * along + across[0], y - math.sin(course) * along + across[1]]
 
-    b_ids = {b["id"]}
-    for robot in tables["robots"]:
-        if robot.get("leader") in b_ids:
-            b_ids.add(robot["id"])
+    a_ids, b_ids = _chain_ids(tables, a["id"]), _chain_ids(tables, b["id"])
     for robot in tables["robots"]:
         if robot["id"] in b_ids:
             robot["pose"] = [*moved(*robot["pose"][:2]), float(robot["pose"][2] + turn)]
     b["speed"] = speed
     b["waypoints"] = [moved(*w) for w in b["waypoints"]]
+    if lone is not None:
+        root, chain = (a["id"], a_ids) if lone == "a" else (b["id"], b_ids)
+        tables["robots"] = [r for r in tables["robots"] if r["id"] == root or r["id"] not in chain]
     return tables
+
+
+def _chain_ids(tables: dict, root: str) -> set[str]:
+    """The root's id and those of every robot below it ([[robots]] lists leaders before followers)."""
+    ids = {root}
+    for robot in tables["robots"]:
+        if robot.get("leader") in ids:
+            ids.add(robot["id"])
+    return ids
 
 
 def draw_encounter(raw: dict, rng: np.random.Generator, draw: EncounterDraw) -> dict:
@@ -218,7 +230,7 @@ def _one(job: tuple) -> dict:
         except ScenarioError as error:  # the field walls the route off at the root's route_clearance
             return {"trial": t, "obstacles": tables["obstacles"], "no_route": str(error)}
     drawn = draw_encounter(raw, rng, draw)
-    return {"trial": t, **drawn, **run_encounter(encounter(raw, **drawn))}
+    return {"trial": t, **drawn, **run_encounter(encounter(raw, **drawn, lone=draw.lone))}
 
 
 def run_encounters(raw: dict, *, trials: int, seed: int, draw, workers: int, progress=None) -> list[dict]:

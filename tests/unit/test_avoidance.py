@@ -142,6 +142,24 @@ def test_an_encounter_at_90_degrees_is_the_shipped_crossing():
         assert after["pose"] == pytest.approx(before["pose"], abs=1e-9), before["id"]
 
 
+@pytest.mark.parametrize("angle", [180.0, 115.0])
+@pytest.mark.parametrize("lone", ["a", "b"])
+def test_a_single_robot_meeting_a_formation_keeps_every_pair_apart_and_the_formation_re_forms(lone, angle):
+    """`fleet encounters crossing-formations --lone a|b`: one chain's root alone, head-on and at
+    115 degrees to the other chain, ranked before it (a) or after (b); with avoidance off (the
+    positive control) a pair comes closer than the safety distance."""
+    from launch.analysis.encounters import encounter, run_encounter
+    from protocol.scenario import load_raw
+
+    raw = load_raw(scenario_path("crossing-formations"))
+    tables = encounter(raw, angle=angle, offset=1.0, lone=lone)
+    assert sorted(r["id"] for r in tables["robots"]) == {"a": ["a1", "b1", "b2", "b3"], "b": ["a1", "a2", "a3", "b1"]}[lone]
+    held = run_encounter(tables)
+    assert held["unsafe_pairs"] == 0 and held["reformed"] and held["min_ratio"] >= 1.0, held
+    tables["defaults"]["safety"]["avoid"] = False
+    assert run_encounter(tables)["unsafe_pairs"] > 0
+
+
 def test_an_encounter_says_when_its_chain_re_formed_and_which_followers_stand_for_good():
     """The shipped obstacle field re-forms and stays so from some time on; the same record with
     robot 4 held for the last 5 s away from its slot (and robot 5 following it) reports both not
