@@ -71,18 +71,21 @@ def test_the_crossing_distributed_in_lockstep_reports_the_same_unsafe_pairs_and_
     assert sizes and all(np.allclose(row[:, 0], [3.0, 3.0, 3.0, 3.0, 4.5, 3.0]) for row in sizes)
 
 
-def test_a_head_on_encounter_keeps_every_pair_apart_in_lockstep_bit_identical_to_in_process(tmp_path):
+@pytest.mark.parametrize("angle, offset, first_plans", [(180.0, 2.0, "estimated"), (115.0, 0.0, None)])
+def test_head_on_and_obtuse_encounters_keep_every_pair_apart_in_lockstep_bit_identical_to_in_process(tmp_path, angle, offset, first_plans):
     """crossing-formations turned head-on (fleet encounters' geometry, 2 apart across the course),
     with the first plans estimated from the scenario ([safety] first_plans = "estimated": the agents
-    predict the waypoint roots and the followers at step 0 as the in-process run does): no pair under
-    the safety distance, and the same run over Zenoh as in one process."""
+    predict the waypoint roots and the followers at step 0 as the in-process run does), and turned
+    to 115 degrees at the shipped settings: no pair under the safety distance, and the same run
+    over Zenoh as in one process."""
     from launch.analysis.encounters import encounter
     from protocol.scenario import dumps, load_raw, parse
     from tests.support import run_summarised
 
-    tables = encounter(load_raw(scenario_path("crossing-formations")), angle=180.0, offset=2.0)
-    tables["defaults"]["safety"]["first_plans"] = "estimated"
-    path = tmp_path / "head-on.toml"
+    tables = encounter(load_raw(scenario_path("crossing-formations")), angle=angle, offset=offset)
+    if first_plans is not None:
+        tables["defaults"]["safety"]["first_plans"] = first_plans
+    path = tmp_path / "encounter.toml"
     path.write_text(dumps(tables))
     _, _, reference = run_summarised(parse(tables))
     assert reference["unsafe_pairs"] == []
