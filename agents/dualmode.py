@@ -51,7 +51,8 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
     avoiding robot keeps its MPC's input within `compatible` of that plan, so it is there within
     dv x dt; a script is exactly there (agents/factory.py: ahead_of). Why: in random field 65
     (seed 1) robot 3 drove on towards robot 2, whose plan it gave way to, and when robot 2
-    braked instead, swerved into an obstacle's margin and stood there for good.
+    braked instead, swerved into an obstacle's margin and stood there for good; in field 139
+    (seed 5) robot 3 drove off at 50 as robot 2, whose plan stood, drove off too, 6.28 apart.
   - The step counts as avoiding ("active" or "relaxed"); its status says which and why.
 - Decision.avoid: "off" (nothing in range), "clear" (in range, no constraint binds), "active"
   (a distance constraint binds: the plan is bent by it), "relaxed" (the plan intrudes: the
