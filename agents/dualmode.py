@@ -48,8 +48,9 @@ Collision avoidance (params.avoid; agents/avoidance.py), not in the paper:
     stands at k+1, not where its plan put it.
   - The same rule keeps the next step the required distance plus a margin from where each robot
     this one gives way to (Scenario.gives_way_to) is predicted at k+1 by the plan it sent: an
-    avoiding robot keeps its MPC's input within `compatible` of that plan, so it is there within
-    dv x dt; a script is exactly there (agents/factory.py: ahead_of). Why: in random field 65
+    avoiding robot keeps its MPC's input within `compatible` of that plan, so unless it takes an
+    emergency manoeuvre (which `compatible` does not bind) it is there within dv x dt; a script
+    is exactly there (agents/factory.py: ahead_of). Why: in random field 65
     (seed 1) robot 3 drove on towards robot 2, whose plan it gave way to, and when robot 2
     braked instead, swerved into an obstacle's margin and stood there for good; in field 139
     (seed 5) robot 3 drove off at 50 as robot 2, whose plan stood, drove off too, 6.28 apart.

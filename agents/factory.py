@@ -27,8 +27,9 @@ def terminal_law(robot: RobotConfig, dt: float):
 def ahead_of(scenario: Scenario, robot_id: str) -> dict[str, float]:
     """The robots robot_id gives way to, each with how far it may be from where the plan it sent
     puts it a step on (agents/dualmode.py, the one-step rule): 0 for a script, which drives its
-    plan; compatible's dv x dt for an avoiding robot, which keeps within it of its plan; none for
-    a robot that may depart from its plan as far as U allows (compatible = false, or no avoidance)."""
+    plan; compatible's dv x dt for an avoiding robot, whose MPC keeps within it of its plan (its
+    emergency manoeuvres do not); none for a robot that may depart from its plan as far as U
+    allows (compatible = false, or no avoidance)."""
     if scenario.robot(robot_id).avoid is None:
         return {}
     ahead = {}

@@ -18,7 +18,7 @@
     fleet ctl RUN_DIR reshape|route FILE [--at STEP]   change it: new leaders and set points, or a root's route
     fleet compare SUMMARY SUMMARY                equal cmd_sha256 and final poses, robot by robot?
     fleet montecarlo SCENARIO [--trials M] [--seed S] [--offset R] [--heading A] [--workers W] [--out DIR]
-    fleet encounters SCENARIO [--trials M] [--seed S] [--angles A B] [--offset D] [--lone] [--workers W] [--out DIR]
+    fleet encounters SCENARIO [--trials M] [--seed S] [--angles A B] [--offset D] [--lone a|b] [--workers W] [--out DIR]
 
 Exit codes: 0 success; 2 bad scenario or arguments (one line naming the field, nothing
 started); 1 a run or process failed; 130 / 143 stopped by SIGINT / SIGTERM.

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.geometry import cartesian_error
-from agents.routes import route_path
+from agents.waypoints import VirtualTarget
 from launch.analysis.montecarlo import CHAIN_CRITERIA, run_trials
 from launch.analysis.runner import run_in_process
 from launch.analysis.summary import separation
@@ -98,19 +98,29 @@ def obstacle_field(raw: dict, rng: np.random.Generator, draw: FieldDraw) -> dict
     return tables
 
 
-def timed_as_shipped(raw: dict, tables: dict) -> dict:
+def _arrival(scenario) -> float:
+    """When the waypoint root's target reaches the end of its path, never waiting for the root."""
+    root = next(r for r in scenario.robots if r.route is not None)
+    target = VirtualTarget(root.pose, root.route, scenario.dt, scenario.obstacles)
+    return (target.total - target.s) / root.route.speed
+
+
+def after_arrival(raw: dict) -> float:
+    """How long the scenario runs after its waypoint root's target reaches the end of its path."""
+    scenario = parse(raw)
+    return scenario.duration - _arrival(scenario)
+
+
+def timed_as_shipped(raw: dict, tables: dict, after: float | None = None) -> dict:
     """The drawn field's tables run for as long after its root's target reaches the end of its
-    path as the scenario runs after its own: a field whose path round the obstacles is longer
-    (up to 2.8 s at speed 25 on seed 1) gets that much more time, one that is shorter less. Raises
-    ScenarioError where the field walls the route off."""
-    def arrival(scenario) -> float:
-        root = next(r for r in scenario.robots if r.route is not None)
-        path = route_path(root.pose, root.route, scenario.obstacles)
-        return (float(np.hypot(*np.diff(path, axis=0).T).sum()) - root.route.gap) / root.route.speed
-    shipped, drawn = parse(raw), parse(tables)
+    path as the scenario runs after its own (`after`, after_arrival(raw) if not given): a field
+    whose path round the obstacles is longer (up to 2.8 s at speed 25 on seed 1) gets that much
+    more time, one that is shorter less. Raises ScenarioError where the field walls the route off."""
+    after = after_arrival(raw) if after is None else after
+    drawn = parse(tables)
     timed = copy.deepcopy(tables)
-    steps = math.ceil(round((shipped.duration + arrival(drawn) - arrival(shipped)) / shipped.dt, 6))
-    timed["scenario"]["duration"] = round(steps * shipped.dt, 9)
+    steps = math.ceil(round((_arrival(drawn) + after) / drawn.dt, 6))
+    timed["scenario"]["duration"] = round(steps * drawn.dt, 9)
     return timed
 
 
@@ -220,12 +230,12 @@ def standing_at_end(scenario, record, robot_id: str) -> bool:
 
 
 def _one(job: tuple) -> dict:
-    raw, t, seed, draw = job
+    raw, t, seed, draw, after = job
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(t + 1)[t])
     if isinstance(draw, FieldDraw):
         tables = obstacle_field(raw, rng, draw)
         try:
-            timed = timed_as_shipped(raw, tables)
+            timed = timed_as_shipped(raw, tables, after)
             return {"trial": t, "obstacles": tables["obstacles"], "duration": timed["scenario"]["duration"], **run_encounter(timed)}
         except ScenarioError as error:  # the field walls the route off at the root's route_clearance
             return {"trial": t, "obstacles": tables["obstacles"], "no_route": str(error)}
@@ -235,7 +245,8 @@ def _one(job: tuple) -> dict:
 
 def run_encounters(raw: dict, *, trials: int, seed: int, draw, workers: int, progress=None) -> list[dict]:
     """draw: EncounterDraw (two formations) or FieldDraw (obstacle fields)."""
-    return run_trials(_one, [(raw, t, seed, draw) for t in range(trials)], workers=workers, progress=progress)
+    after = after_arrival(raw) if isinstance(draw, FieldDraw) else None  # the scenario's, once for every field
+    return run_trials(_one, [(raw, t, seed, draw, after) for t in range(trials)], workers=workers, progress=progress)
 
 
 def encounter_table(results: list[dict]) -> dict:

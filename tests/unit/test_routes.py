@@ -75,9 +75,9 @@ def test_a_root_does_not_drive_into_a_pocket_to_reach_a_waypoint_inside_an_obsta
 
     raw = load_raw(scenario_path("obstacle-field"))
     field = timed_as_shipped(raw, obstacle_field(raw, np.random.default_rng(np.random.SeedSequence(7).spawn(24)[23]), FieldDraw()))
-    root = parse(field).robot("1")
-    obstacles = parse(field).obstacles
-    path = planned_path([root.pose[:2], *root.route.waypoints], obstacles, root.route.clearance)
+    scenario = parse(field)
+    root = scenario.robot("1")
+    path = planned_path([root.pose[:2], *root.route.waypoints], scenario.obstacles, root.route.clearance)
     turns = np.abs(np.angle(np.exp(1j * np.diff(np.arctan2(*np.diff(path, axis=0).T[::-1])))))
     assert turns.max() < 2.0, turns.max()  # no hairpin
     result = run_encounter(field)
